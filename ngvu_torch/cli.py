@@ -1,0 +1,51 @@
+"""The ``ngvu`` command line: one sub-command per module in :mod:`ngvu_torch.commands`.
+
+Each command module defines ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``.
+Bad input raises :class:`~ngvu_torch.errors.ConfigError`, printed here as one line (exit 2) before
+anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import ConfigError
+
+COMMANDS = ("synapse", "cell", "arterial", "micro", "ensemble", "summarize")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        sys.stderr.write(f"ngvu: error: {message}\n")
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="ngvu", description="ngvu-torch: batched 3D-1D-0D NGVU model")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name in COMMANDS:
+        try:
+            mod = importlib.import_module(f"ngvu_torch.commands.{name}")
+        except ModuleNotFoundError as e:
+            if e.name == f"ngvu_torch.commands.{name}":
+                continue  # command not built yet
+            raise
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except ConfigError as e:
+        sys.stderr.write(f"ngvu {args.command}: error: {e}\n")
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

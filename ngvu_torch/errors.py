@@ -1,0 +1,9 @@
+"""Errors raised on bad input, before any work starts."""
+
+
+class ConfigError(ValueError):
+    """A configuration, parameter, file or command-line value that cannot be used.
+
+    The message names the field (and the file where there is one), the value and what is allowed;
+    the CLI prints it as one line and exits non-zero without writing anything.
+    """
