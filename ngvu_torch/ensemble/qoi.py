@@ -1,0 +1,131 @@
+"""Quantities of interest: reductions of recorded trajectories, computed on the run's device.
+
+A QoI reads one recorded variable x(t) ``[members, n_units, n_time]`` (or a release count) over a
+time window [t0, t1] (default: the whole run) and gives one value per unit ``(member, unit)``;
+``per = "member"`` averages that over the member's units ``(member,)``. Kinds:
+
+==================  =====================================================  =============
+kind                value                                                  units
+==================  =====================================================  =============
+max / min           max_t x, min_t x (peak radius, ...)                    units of x
+mean                (1/n) sum_t x (mean radius, mean astrocyte Ca, ...)    units of x
+std                 population standard deviation over t                   units of x
+final               x at the last record time in the window                units of x
+time_of_max         time of the first maximum (time to peak)               s
+dilation_percent    100 (max_window x - mean_baseline x) / mean_baseline x  %
+release_rate        release events of ``source`` per second of the run     1/s
+==================  =====================================================  =============
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ..errors import ConfigError
+
+KINDS = ("max", "min", "mean", "std", "final", "time_of_max", "dilation_percent", "release_rate")
+_KEYS = {"kind", "variable", "source", "per", "window_s", "baseline_s", "long_name"}
+
+
+@dataclass(frozen=True)
+class QoI:
+    name: str
+    kind: str
+    variable: str | None  # recorded variable read (None for release_rate)
+    source: str | None  # release-count name (release_rate only)
+    per: str  # "unit" -> (member, unit); "member" -> (member,), mean over units
+    window_s: tuple[float, float] | None
+    baseline_s: tuple[float, float] | None
+    units: str
+    long_name: str
+
+    def as_dict(self) -> dict:
+        return {"kind": self.kind, "variable": self.variable, "source": self.source, "per": self.per,
+                "window_s": self.window_s, "baseline_s": self.baseline_s, "units": self.units}
+
+    def dims(self) -> tuple[str, ...]:
+        return ("member", "unit") if self.per == "unit" else ("member",)
+
+    def compute(self, time_s: torch.Tensor, variables: dict[str, torch.Tensor],
+                counts: dict[str, torch.Tensor], duration_s: float) -> torch.Tensor:
+        """The QoI of one chunk: ``[members, n_units]`` or ``[members]``."""
+        if self.kind == "release_rate":
+            q = counts[self.source].to(time_s.dtype) / duration_s
+        else:
+            x, t = _window(variables[self.variable], time_s, self.window_s)
+            if self.kind == "max":
+                q = x.amax(dim=-1)
+            elif self.kind == "min":
+                q = x.amin(dim=-1)
+            elif self.kind == "mean":
+                q = x.mean(dim=-1)
+            elif self.kind == "std":
+                q = x.std(dim=-1, correction=0)
+            elif self.kind == "final":
+                q = x[..., -1]
+            elif self.kind == "time_of_max":
+                q = t[x.argmax(dim=-1)]
+            else:  # dilation_percent
+                base = _window(variables[self.variable], time_s, self.baseline_s)[0].mean(dim=-1)
+                q = 100.0 * (x.amax(dim=-1) - base) / base
+        return q.mean(dim=1) if self.per == "member" else q
+
+
+def _window(x: torch.Tensor, t: torch.Tensor, window) -> tuple[torch.Tensor, torch.Tensor]:
+    if window is None:
+        return x, t
+    keep = (t >= window[0] - 1e-12) & (t <= window[1] + 1e-12)
+    return x[..., keep], t[keep]
+
+
+def _interval(table: dict, key: str, duration_s: float, where: str):
+    if key not in table:
+        return None
+    v = table[key]
+    ok = isinstance(v, list) and len(v) == 2 and all(isinstance(a, (int, float)) and not isinstance(a, bool)
+                                                      for a in v)
+    if not ok or not (0.0 <= v[0] < v[1] <= duration_s):
+        raise ConfigError(f"{where}: {key} = {v!r} must be [t0, t1] with 0 <= t0 < t1 <= duration_s = "
+                          f"{duration_s:g}")
+    return float(v[0]), float(v[1])
+
+
+def parse_qoi(name: str, table: dict, model, duration_s: float, where: str) -> QoI:
+    """Validate one ``[qoi.<name>]`` table against the model's variables and release counts."""
+    extra = sorted(set(table) - _KEYS)
+    if extra:
+        raise ConfigError(f"{where}: unknown key {extra[0]!r}; allowed: {', '.join(sorted(_KEYS))}")
+    kind = table.get("kind")
+    if kind not in KINDS:
+        raise ConfigError(f"{where}: kind = {kind!r}; allowed: {', '.join(KINDS)}")
+    per = table.get("per", "unit")
+    if per not in ("unit", "member"):
+        raise ConfigError(f"{where}: per = {per!r}; allowed: unit, member")
+    window = _interval(table, "window_s", duration_s, where)
+    baseline = _interval(table, "baseline_s", duration_s, where)
+    variable, source = table.get("variable"), table.get("source")
+    if kind == "release_rate":
+        allowed = tuple(getattr(model, "release_counts", ()))
+        if source not in allowed:
+            raise ConfigError(f"{where}: source = {source!r}; model {model.name} counts releases of: "
+                              f"{', '.join(allowed) or 'nothing'}")
+        if variable is not None or window is not None or baseline is not None:
+            raise ConfigError(f"{where}: kind = 'release_rate' takes source only (counts over the whole run)")
+        units, long = "1/s", f"{source} release rate"
+    else:
+        if variable not in model.variables:
+            raise ConfigError(f"{where}: variable = {variable!r} is not a variable of model {model.name}; "
+                              f"allowed: {', '.join(model.variables)}")
+        if source is not None:
+            raise ConfigError(f"{where}: source = {source!r} applies to kind = 'release_rate' only")
+        if (kind == "dilation_percent") != (baseline is not None):
+            raise ConfigError(f"{where}: baseline_s = {table.get('baseline_s')!r}: kind = 'dilation_percent' "
+                              "needs baseline_s, other kinds take none")
+        vunits, vlong = model.variables[variable]
+        units = {"time_of_max": "s", "dilation_percent": "%"}.get(kind, vunits)
+        long = f"{kind} of {vlong}"
+    if per == "member":
+        long += " (mean over units)"
+    return QoI(name, kind, variable, source, per, window, baseline, units, table.get("long_name", long))

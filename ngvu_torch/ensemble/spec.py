@@ -1,0 +1,337 @@
+"""Ensemble specification: the TOML schema, its validation and the resolved (hashable) form.
+
+A spec file (``ensembles/*.toml``) has top-level keys and five optional tables::
+
+    model = "synapse"            # registered batched model (ngvu_torch.models)
+    preset = "paper"             # parameter preset
+    duration_s = 2.0             # simulated time per member (s)
+    dt_ms = 0.01                 # integration step (ms); omit for the model's production step
+    n_units = 1                  # 0D units per member
+    members = 8                  # ensemble size (Saltelli: N (2D + 2), or give sampler.base_samples)
+    seed = 1                     # sampling and noise seed
+    chunk_size = 4               # members per batch = per store chunk
+    device = "cpu"               # cpu, cuda, cuda:N
+    dtype = "float64"            # float64 (reference) or float32
+    out = "smoke.zarr"           # output store (relative to the working directory)
+
+    [set]                        # fixed overrides, dotted name = value
+    "astrocyte.v_beta" = 0.3
+    [record]                     # stored trajectories [member, unit, time]
+    variables = ["ca_astro"]
+    dt_ms = 10.0
+    [sampler]                    # montecarlo | lhs | sobol | saltelli
+    method = "lhs"
+    [params."astrocyte.v_beta"]  # uncertain parameters (see sampling.Distribution)
+    dist = "uniform"
+    low = 0.1
+    high = 0.3
+    per = "member"               # or "unit": one draw per unit
+    [qoi.peak_ca]                # quantities of interest (see qoi.QoI)
+    kind = "max"
+    variable = "ca_astro"
+
+Everything is checked before any work: an unknown key, parameter or variable, an impossible
+distribution or one whose support leaves the parameter's allowed range is a
+:class:`~ngvu_torch.errors.ConfigError` naming the file, the key and the value.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from ..errors import ConfigError
+from ..models import get_model
+from ..outputs import check_out_path
+from ..params import load_params
+from ..params.loader import ParamSet
+from .qoi import QoI, parse_qoi
+from .sampling import SAMPLERS, Distribution, parse_distribution
+
+_TOP = {"model", "preset", "duration_s", "dt_ms", "n_units", "members", "seed", "chunk_size", "device",
+        "dtype", "out", "set", "record", "sampler", "params", "qoi"}
+_RECORD = {"variables", "dt_ms"}
+_SAMPLER = {"method", "scramble", "second_order", "base_samples"}
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+LAYOUT_KEYS = ("chunk_size", "out")  # how a run is laid out, not what it computes (not hashed)
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One uncertain parameter: dotted name, distribution, per member or per unit, unit string."""
+
+    name: str
+    dist: Distribution
+    per: str
+    unit: str
+
+
+@dataclass(frozen=True)
+class EnsembleSpec:
+    """A validated ensemble: everything the runner, the store and the workers need."""
+
+    path: str
+    model: str
+    preset: str
+    duration_s: float
+    dt_ms: float | None
+    n_units: int
+    members: int
+    seed: int
+    chunk_size: int
+    device: str
+    dtype: str
+    out: str
+    fixed: dict[str, float]
+    record: tuple[str, ...]
+    record_dt_ms: float
+    sampler: str
+    scramble: bool
+    second_order: bool
+    params: tuple[ParamSpec, ...]
+    qois: tuple[QoI, ...]
+    resolved_params: dict = field(repr=False, default_factory=dict)
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return DTYPES[self.dtype]
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.members // self.chunk_size)
+
+    def chunk(self, i: int) -> slice:
+        """Member range of chunk ``i`` (global ids)."""
+        return slice(i * self.chunk_size, min(self.members, (i + 1) * self.chunk_size))
+
+    def member_params(self) -> tuple[ParamSpec, ...]:
+        return tuple(p for p in self.params if p.per == "member")
+
+    def unit_params(self) -> tuple[ParamSpec, ...]:
+        return tuple(p for p in self.params if p.per == "unit")
+
+    def model_variables(self) -> tuple[str, ...]:
+        """Variables the model must record: the stored ones and those the QoIs read."""
+        need = list(self.record)
+        need += [q.variable for q in self.qois if q.variable and q.variable not in need]
+        return tuple(need)
+
+    def resolved(self) -> dict:
+        """Plain-data spec with every default filled in (stored in the output's attributes)."""
+        return {
+            "model": self.model, "preset": self.preset, "duration_s": self.duration_s, "dt_ms": self.dt_ms,
+            "n_units": self.n_units, "members": self.members, "seed": self.seed, "device": self.device,
+            "dtype": self.dtype, "chunk_size": self.chunk_size, "out": self.out, "set": dict(self.fixed),
+            "record": {"variables": list(self.record), "dt_ms": self.record_dt_ms},
+            "sampler": {"method": self.sampler, "scramble": self.scramble, "second_order": self.second_order},
+            "params": {p.name: {**p.dist.as_dict(), "per": p.per, "unit": p.unit} for p in self.params},
+            "qoi": {q.name: q.as_dict() for q in self.qois},
+            "parameter_values": self.resolved_params,
+        }
+
+    def science(self) -> dict:
+        """The resolved spec without layout keys: what determines the results bitwise."""
+        return {k: v for k, v in self.resolved().items() if k not in LAYOUT_KEYS}
+
+    def hash(self) -> str:
+        """sha256 of :meth:`science`: a store made by another spec is refused on resume."""
+        text = json.dumps(self.science(), sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    def load(self) -> tuple[object, ParamSet]:
+        """The model object and the fixed-value parameter set."""
+        model = get_model(self.model)
+        return model, load_params(model.submodels, self.preset, self.fixed)
+
+
+def _check_keys(table: dict, allowed: set, where: str) -> None:
+    extra = sorted(set(table) - allowed)
+    if extra:
+        raise ConfigError(f"{where}: unknown key {extra[0]!r} (= {table[extra[0]]!r}); allowed: "
+                          f"{', '.join(sorted(allowed))}")
+
+
+def _get(table: dict, key: str, kind, where: str, default=None, required: bool = False):
+    if key not in table:
+        if required:
+            raise ConfigError(f"{where}: missing required key {key!r}")
+        return default
+    v = table[key]
+    ok = isinstance(v, kind) and not (isinstance(v, bool) and kind is not bool)
+    if not ok:
+        names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise ConfigError(f"{where}: {key} = {v!r} must be {names}")
+    return v
+
+
+def _positive(v, key: str, where: str, integer: bool = False):
+    if v is None:
+        return None
+    if not (math.isfinite(v) and v > 0):
+        raise ConfigError(f"{where}: {key} = {v!r} must be positive")
+    return int(v) if integer else float(v)
+
+
+def _check_device(device: str, where: str) -> str:
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise ConfigError(f"{where}: device = {device!r} is not a torch device; use cpu or cuda[:N]") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"{where}: device = {device!r}; allowed: cpu, cuda[:N]")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"{where}: device = {device!r} but no CUDA device is available; use cpu")
+    return device
+
+
+def load_spec(path, *, members: int | None = None, chunk_size: int | None = None, out: str | None = None,
+              device: str | None = None, dtype: str | None = None) -> EnsembleSpec:
+    """Read and validate ``path``; keyword arguments are command-line overrides (None: from the file)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: spec file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    w = str(path)
+    _check_keys(doc, _TOP, w)
+
+    model_name = _get(doc, "model", str, w, required=True)
+    try:
+        model = get_model(model_name)
+    except ConfigError as e:
+        raise ConfigError(f"{w}: model: {e}") from None
+    preset = _get(doc, "preset", str, w, "paper")
+    if preset not in model.presets:
+        raise ConfigError(f"{w}: preset = {preset!r}; model {model_name} allows {', '.join(model.presets)}")
+    fixed = _get(doc, "set", dict, w, {})
+    try:
+        params = load_params(model.submodels, preset, fixed)
+    except ConfigError as e:
+        raise ConfigError(f"{w}: [set]: {e}") from None
+
+    duration = _positive(_get(doc, "duration_s", (int, float), w, required=True), "duration_s", w)
+    dt_ms = _positive(_get(doc, "dt_ms", (int, float), w), "dt_ms", w)
+    n_units = _positive(_get(doc, "n_units", int, w, 1), "n_units", w, integer=True)
+    seed = _get(doc, "seed", int, w, 0)
+    if seed < 0:
+        raise ConfigError(f"{w}: seed = {seed!r} must be >= 0")
+    dtype = dtype if dtype is not None else _get(doc, "dtype", str, w, "float64")
+    if dtype not in DTYPES:
+        raise ConfigError(f"{w}: dtype = {dtype!r}; allowed: {', '.join(DTYPES)}")
+    device = _check_device(device if device is not None else _get(doc, "device", str, w, "cpu"), w)
+
+    rec = _get(doc, "record", dict, w, {})
+    _check_keys(rec, _RECORD, f"{w}: [record]")
+    record = _get(rec, "variables", list, f"{w}: [record]", [])
+    record_dt = _positive(_get(rec, "dt_ms", (int, float), f"{w}: [record]", 10.0), "dt_ms", f"{w}: [record]")
+    for v in record:
+        if v not in model.variables:
+            raise ConfigError(f"{w}: [record] variables: unknown variable {v!r} of model {model_name}; "
+                              f"allowed: {', '.join(model.variables)}")
+    if len(set(record)) != len(record):
+        raise ConfigError(f"{w}: [record] variables = {record!r} lists a variable twice")
+    if dt_ms is not None and record_dt < dt_ms:
+        raise ConfigError(f"{w}: [record] dt_ms = {record_dt!r} is below the step dt_ms = {dt_ms!r}")
+
+    samp = _get(doc, "sampler", dict, w, {})
+    sw = f"{w}: [sampler]"
+    _check_keys(samp, _SAMPLER, sw)
+    method = _get(samp, "method", str, sw, "montecarlo")
+    if method not in SAMPLERS:
+        raise ConfigError(f"{sw}: method = {method!r}; allowed: {', '.join(SAMPLERS)}")
+    scramble = _get(samp, "scramble", bool, sw, True)
+    second_order = _get(samp, "second_order", bool, sw, True)
+    base = _get(samp, "base_samples", int, sw)
+    if base is not None and method != "saltelli":
+        raise ConfigError(f"{sw}: base_samples = {base!r} applies to method = 'saltelli' only")
+
+    pspecs = []
+    ptab = _get(doc, "params", dict, w, {})
+    for name, table in ptab.items():
+        pw = f"{w}: [params.{name!r}]"
+        if name not in params:
+            raise ConfigError(f"{pw}: {params._unknown(name, 'parameter')}")
+        if name in fixed:
+            raise ConfigError(f"{pw}: {name} is also fixed in [set]; give it one or the other")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{pw}: must be a table with dist = ... ")
+        per = table.get("per", "member")
+        if per not in ("member", "unit"):
+            raise ConfigError(f"{pw}: per = {per!r}; allowed: member, unit")
+        dist = parse_distribution({k: v for k, v in table.items() if k != "per"}, pw)
+        p = params[name]
+        lo, hi = dist.support()
+        if (lo < p.lo and p.lo > -1e308) or (hi > p.hi and p.hi < 1e308):  # 1e308 stands for inf
+            raise ConfigError(f"{pw}: {dist.describe()} has support [{lo:g}, {hi:g}] {p.unit}, outside the "
+                              f"allowed range of {name}: [{p.lo:g}, {p.hi:g}] {p.unit}"
+                              + ("; use truncnormal" if dist.kind in ("normal", "lognormal") else ""))
+        pspecs.append(ParamSpec(name, dist, per, p.unit))
+    if method == "saltelli":
+        if not pspecs:
+            raise ConfigError(f"{sw}: method = 'saltelli' needs at least one entry in [params]")
+        if any(p.per == "unit" for p in pspecs):
+            raise ConfigError(f"{sw}: method = 'saltelli' takes per-member parameters only (per = 'unit' found)")
+
+    members = members if members is not None else _get(doc, "members", int, w)
+    members = _members(method, members, base, len(pspecs), second_order, w)
+    chunk_size = chunk_size if chunk_size is not None else _get(doc, "chunk_size", int, w, min(members, 256))
+    chunk_size = _positive(chunk_size, "chunk_size", w, integer=True)
+
+    qois = []
+    qtab = _get(doc, "qoi", dict, w, {})
+    taken = set(record) | {"status", "sample", "unit_sample", "chunk_complete"}
+    for name, table in qtab.items():
+        qw = f"{w}: [qoi.{name}]"
+        if name in taken:
+            raise ConfigError(f"{qw}: name {name!r} is already used by a stored variable")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{qw}: must be a table with kind = ...")
+        qois.append(parse_qoi(name, table, model, duration, qw))
+
+    out = out if out is not None else _get(doc, "out", str, w, f"{path.stem}.zarr")
+    check_out_path(out)
+    return EnsembleSpec(
+        path=w, model=model_name, preset=preset, duration_s=duration, dt_ms=dt_ms, n_units=n_units,
+        members=members, seed=seed, chunk_size=chunk_size, device=device, dtype=dtype, out=out,
+        fixed={k: float(v) for k, v in fixed.items()}, record=tuple(record), record_dt_ms=record_dt,
+        sampler=method, scramble=scramble, second_order=second_order, params=tuple(pspecs), qois=tuple(qois),
+        resolved_params={k: v["value"] for k, v in params.resolved().items()},
+    )
+
+
+def _members(method: str, members, base, d: int, second_order: bool, where: str) -> int:
+    """Ensemble size; Sobol designs need powers of two, Saltelli designs N (2D + 2) rows (N (D + 2))."""
+    if method == "saltelli":
+        per_base = 2 * d + 2 if second_order else d + 2
+        if members is None and base is None:
+            raise ConfigError(f"{where}: method = 'saltelli' needs members or sampler.base_samples")
+        if members is not None:
+            if members % per_base:
+                raise ConfigError(f"{where}: members = {members!r} is not a multiple of "
+                                  f"{'2D + 2' if second_order else 'D + 2'} = {per_base} (D = {d})")
+            if base is not None and base * per_base != members:
+                raise ConfigError(f"{where}: members = {members} does not equal base_samples x {per_base} = "
+                                  f"{base * per_base}")
+            base = members // per_base
+        if base < 1 or base & (base - 1):
+            raise ConfigError(f"{where}: Saltelli base sample count N = {base!r} must be a power of two")
+        return base * per_base
+    if members is None:
+        raise ConfigError(f"{where}: missing required key 'members'")
+    members = _positive(members, "members", where, integer=True)
+    if method == "sobol" and members & (members - 1):
+        raise ConfigError(f"{where}: members = {members} must be a power of two for method = 'sobol' "
+                          "(balance of Sobol' points)")
+    return members
+
+
+__all__ = ["EnsembleSpec", "ParamSpec", "load_spec", "DTYPES"]

@@ -1,0 +1,107 @@
+"""A tiny batched model for the ensemble tests: Euler-Maruyama Ornstein-Uhlenbeck units.
+
+dx = [k (mu - x) + growth x^2] dt + sigma dW per unit; a member whose |x| exceeds x_max is frozen
+with OUT_OF_RANGE, a non-finite one with NONFINITE. Its noise is keyed by (seed, global member id)
+only, like the real models, so chunking cannot change a trajectory. ``install_toy`` registers it
+as model ``toy`` with its parameter file ``toy.toml`` (no tests live here).
+"""
+
+import torch
+
+from ngvu_torch import models
+from ngvu_torch.integrate import status as st
+from ngvu_torch.models import RunResult
+from ngvu_torch.params import loader
+
+TOY_TOML = """
+[meta]
+submodel = "toy"
+units = "uM, s"
+description = "test model"
+
+[k]
+value = 2.0
+unit = "1/s"
+range = [0.0, 100.0]
+source = "test"
+
+[mu]
+value = 1.0
+unit = "uM"
+range = [-10.0, 10.0]
+source = "test"
+
+[sigma]
+value = 0.3
+unit = "uM/s^0.5"
+range = [0.0, 10.0]
+source = "test"
+
+[x0]
+value = 0.0
+unit = "uM"
+range = [-10.0, 10.0]
+source = "test"
+
+[growth]
+value = 0.0
+unit = "1/(uM s)"
+range = [0.0, 1e308]
+source = "test"
+
+[x_max]
+value = 50.0
+unit = "uM"
+range = [0.0, 1e308]
+source = "test"
+"""
+
+NAMES = ("toy.k", "toy.mu", "toy.sigma", "toy.x0", "toy.growth", "toy.x_max")
+
+
+class ToyModel:
+    name = "toy"
+    submodels = ("toy",)
+    presets = ("paper",)
+    variables = {"x": ("uM", "toy state"), "x2": ("uM^2", "square of the toy state")}
+    release_counts = ("up",)
+
+    def run(self, params, request):
+        m, u = request.member_ids.numel(), request.n_units
+        kw = {"dtype": request.dtype, "device": request.device}
+        per = {k: v.repeat_interleave(u) for k, v in request.per_member.items()}
+        per.update({k: v.reshape(-1) for k, v in request.per_unit.items()})
+        k, mu, sigma, x0, growth, x_max = params.table(NAMES, m * u, per, **kw).view(6, m, u)
+        dt = (request.dt_ms or 1.0) * 1e-3
+        every = round(request.record_dt_ms * 1e-3 / dt)
+        n_rec = int(request.duration_s / (request.record_dt_ms * 1e-3) + 1e-9)
+        noise = torch.stack([
+            torch.randn(u, n_rec * every, generator=torch.Generator().manual_seed(request.seed * 1_000_003 + int(i)),
+                        dtype=torch.float64) for i in request.member_ids]).to(**kw)
+        x = x0.clone()
+        status = torch.zeros(m, dtype=torch.int8, device=request.device)
+        up = torch.zeros(m, u, dtype=torch.int64, device=request.device)
+        rec = [x]
+        for n in range(n_rec * every):
+            new = x + dt * (k * (mu - x) + growth * x * x) + sigma * dt**0.5 * noise[:, :, n]
+            bad = torch.where(~torch.isfinite(new).all(1), st.NONFINITE,
+                              torch.where((new.abs() > x_max).any(1), st.OUT_OF_RANGE, st.OK)).to(torch.int8)
+            status = torch.where(status == st.OK, bad, status)
+            live = (status == st.OK)[:, None]
+            up += (live & (x < mu) & (new >= mu)).long()
+            x = torch.where(live, new, x)
+            if (n + 1) % every == 0:
+                rec.append(x)
+        xs = torch.stack(rec, dim=-1)
+        t = torch.arange(n_rec + 1, **kw) * request.record_dt_ms * 1e-3
+        out = {"x": xs, "x2": xs * xs}
+        return RunResult(t, {v: out[v] for v in request.record}, status, {"up": up})
+
+
+def install_toy(monkeypatch, tmp_path):
+    """Register ``toy`` and point the parameter loader at a folder holding ``toy.toml``."""
+    pdir = tmp_path / "params"
+    (pdir / "presets").mkdir(parents=True)
+    (pdir / "toy.toml").write_text(TOY_TOML)
+    monkeypatch.setattr(loader, "PACKAGE_DIR", pdir)
+    monkeypatch.setitem(models._REGISTRY, "toy", f"{__name__}:ToyModel")
