@@ -255,10 +255,11 @@ def load_spec(path, *, members: int | None = None, chunk_size: int | None = None
         raise ConfigError(f"{sw}: base_samples = {base!r} applies to method = 'saltelli' only")
 
     pspecs = []
+    known = set(params)  # (ParamSet's ``in`` raises ConfigError for an unknown name)
     ptab = _get(doc, "params", dict, w, {})
     for name, table in ptab.items():
         pw = f"{w}: [params.{name!r}]"
-        if name not in params:
+        if name not in known:
             raise ConfigError(f"{pw}: {params._unknown(name, 'parameter')}")
         if name in fixed:
             raise ConfigError(f"{pw}: {name} is also fixed in [set]; give it one or the other")

@@ -3,7 +3,7 @@
 dx = [k (mu - x) + growth x^2] dt + sigma dW per unit; a member whose |x| exceeds x_max is frozen
 with OUT_OF_RANGE, a non-finite one with NONFINITE. Its noise is keyed by (seed, global member id)
 only, like the real models, so chunking cannot change a trajectory. ``install_toy`` registers it
-as model ``toy`` with its parameter file ``toy.toml`` (no tests live here).
+as model ``toy`` with its parameter file ``toy.toml``; store comparison helpers. No tests live here.
 """
 
 import torch
@@ -105,3 +105,36 @@ def install_toy(monkeypatch, tmp_path):
     (pdir / "toy.toml").write_text(TOY_TOML)
     monkeypatch.setattr(loader, "PACKAGE_DIR", pdir)
     monkeypatch.setitem(models._REGISTRY, "toy", f"{__name__}:ToyModel")
+
+
+def store_arrays(path) -> dict:
+    """Every array of a store (``progress`` excluded) as numpy, and its attributes sans layout."""
+    import numpy as np
+    import zarr
+
+    root = zarr.open_group(path, mode="r", use_consolidated=False)
+    out = {name: np.asarray(a[...]) for name, a in root.arrays()}
+    attrs = {k: v for k, v in root.attrs.items() if k != "chunk_size"}
+    return out, attrs
+
+
+def assert_stores_identical(a, b) -> None:
+    """Bitwise equality of two stores' arrays (NaN patterns included) and attributes."""
+    import numpy as np
+
+    xa, aa = store_arrays(a)
+    xb, ab = store_arrays(b)
+    assert aa == ab
+    assert xa.keys() == xb.keys()
+    for name in xa:
+        u, v = xa[name], xb[name]
+        assert u.dtype == v.dtype and u.shape == v.shape, name
+        if u.dtype.kind == "f":
+            assert np.array_equal(u.view(np.uint8), v.view(np.uint8)), name
+        else:
+            assert np.array_equal(u, v), name
+
+
+def write_spec(path, text: str):
+    path.write_text(text)
+    return path
