@@ -1,0 +1,202 @@
+"""Batched sparse linear algebra for the 3D-1D systems (float64, torch; scipy as the reference).
+
+Members share one sparsity pattern and differ in values: a :class:`Pattern` coalesces the COO
+entries of the assembly once, values are ``[batch, nnz]``, and :class:`BatchedMatrix` applies all
+members at once as one block-diagonal CSR product. Unknowns are ordered [vessel nodes | tissue cells].
+
+Preconditioner (:class:`BlockJacobi`): the exact inverse of each member's small dense vessel block,
+and for the tissue block the shifted separable inverse (s (Mx + My + Mz) + delta_b I)^(-1) of the
+uniform-grid operator (Kronecker sum of 1D factors, diagonalised once with ``eigh``), where the
+shift delta_b is the mean of the member's extra tissue diagonal (coupling, mass, uptake).
+
+Krylov methods: preconditioned CG (symmetric pressure systems) and BiCGSTAB (upwind transport),
+batched over members and right-hand sides, stopping when every ``||r|| / ||b|| <= rtol`` in the
+norm weighted by 1/sqrt(diag A) (which balances vessel and tissue rows of very different size).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+
+
+class Pattern:
+    """Coalesced sparsity pattern of COO entries (``rows``, ``cols``) of an ``n x n`` matrix."""
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, n: int):
+        key = rows.astype(np.int64) * n + cols
+        uniq, inv = np.unique(key, return_inverse=True)
+        self.n = n
+        self.row = torch.from_numpy(uniq // n)
+        self.col = torch.from_numpy(uniq % n)
+        self.inverse = torch.from_numpy(inv.ravel())
+        self.nnz = len(uniq)
+        self.crow = torch.from_numpy(np.searchsorted(uniq // n, np.arange(n + 1)))
+        self.diag = torch.from_numpy(np.searchsorted(uniq, np.arange(n) * (n + 1)))
+
+    def coalesce(self, raw: torch.Tensor) -> torch.Tensor:
+        """Values ``[B, nnz]`` from raw entry values ``[B, n_entries]`` (duplicates summed)."""
+        out = raw.new_zeros(raw.shape[0], self.nnz)
+        return out.index_add_(1, self.inverse.to(raw.device), raw)
+
+
+class BatchedMatrix:
+    """``B`` matrices with a shared :class:`Pattern` and values ``[B, nnz]``."""
+
+    def __init__(self, pattern: Pattern, values: torch.Tensor):
+        self.pattern, self.values = pattern, values
+        b, n, nnz = values.shape[0], pattern.n, pattern.nnz
+        dev = values.device
+        crow = (pattern.crow[:-1].to(dev)[None] + nnz * torch.arange(b, device=dev)[:, None]).reshape(-1)
+        crow = torch.cat([crow, torch.tensor([b * nnz], device=dev)])
+        col = (pattern.col.to(dev)[None] + n * torch.arange(b, device=dev)[:, None]).reshape(-1)
+        with warnings.catch_warnings():  # "sparse CSR support is in beta"
+            warnings.simplefilter("ignore", UserWarning)
+            self._csr = torch.sparse_csr_tensor(crow, col, values.reshape(-1), (b * n, b * n),
+                                                check_invariants=False)
+
+    @property
+    def batch(self) -> int:
+        return self.values.shape[0]
+
+    def diagonal(self) -> torch.Tensor:
+        return self.values[:, self.pattern.diag.to(self.values.device)]
+
+    def __matmul__(self, x: torch.Tensor) -> torch.Tensor:
+        """``[B, n, K] -> [B, n, K]``."""
+        b, n, k = x.shape
+        return (self._csr @ x.reshape(b * n, k)).reshape(b, n, k)
+
+    def dense_block(self, n1: int) -> torch.Tensor:
+        """The leading ``n1 x n1`` block (vessel unknowns) as dense ``[B, n1, n1]``."""
+        p = self.pattern
+        sel = (p.row < n1) & (p.col < n1)
+        out = self.values.new_zeros(self.batch, n1 * n1)
+        out[:, (p.row[sel] * n1 + p.col[sel]).to(self.values.device)] = self.values[:, sel.to(self.values.device)]
+        return out.reshape(self.batch, n1, n1)
+
+    def scipy(self, member: int) -> sp.csr_matrix:
+        p = self.pattern
+        return sp.csr_matrix((self.values[member].cpu().numpy(), p.col.numpy(), p.crow.numpy()), shape=(p.n, p.n))
+
+
+class SeparableInverse:
+    """(s (Mx (+) My (+) Mz) + delta I)^(-1) on [.., z, y, x] fields from dense 1D factors M_d."""
+
+    def __init__(self, factors: tuple[np.ndarray, np.ndarray, np.ndarray], scale: float, dtype=torch.float64,
+                 device="cpu"):
+        eig = [np.linalg.eigh(m) for m in factors]
+        self.q = [torch.as_tensor(v, dtype=dtype, device=device) for _, v in eig]
+        lx, ly, lz = (torch.as_tensor(w, dtype=dtype, device=device) for w, _ in eig)
+        self.lam = scale * (lz[:, None, None] + ly[None, :, None] + lx[None, None, :])  # [z, y, x]
+        self.shape = self.lam.shape
+
+    def __call__(self, r: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        """``r`` [B, n_cells, K], ``delta`` [B] -> [B, n_cells, K]."""
+        b, n, k = r.shape
+        qx, qy, qz = self.q
+        f = r.reshape(b, *self.shape, k)
+        f = torch.einsum("bzyxk,zi,yj,xl->bijlk", f, qz, qy, qx)
+        f = f / (self.lam[None, ..., None] + delta[:, None, None, None, None])
+        f = torch.einsum("bijlk,zi,yj,xl->bzyxk", f, qz, qy, qx)
+        return f.reshape(b, n, k)
+
+
+@dataclass
+class BlockJacobi:
+    """Exact dense inverse of the vessel block, shifted separable inverse of the tissue block."""
+
+    n1: int
+    vessel_inverse: torch.Tensor  # [B, n1, n1]
+    tissue: SeparableInverse
+    shift: torch.Tensor  # [B]
+
+    @classmethod
+    def build(cls, a: BatchedMatrix, n1: int, tissue: SeparableInverse, tissue_diag_extra: torch.Tensor):
+        """``tissue_diag_extra`` [B, n_cells]: the tissue diagonal beyond the grid operator."""
+        return cls(n1, torch.linalg.inv(a.dense_block(n1)), tissue, tissue_diag_extra.mean(dim=1))
+
+    def __call__(self, r: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.vessel_inverse @ r[:, : self.n1], self.tissue(r[:, self.n1:], self.shift)], dim=1)
+
+
+@dataclass
+class KrylovInfo:
+    iterations: int
+    relative_residual: torch.Tensor  # [B, K] in the 1/sqrt(diag)-weighted norm
+
+
+def _wnorm(r, w):
+    return torch.linalg.vector_norm(r * w[..., None], dim=1)
+
+
+def cg(matvec, precond, b: torch.Tensor, weight: torch.Tensor, rtol: float = 1e-12, maxiter: int = 2000):
+    """Preconditioned conjugate gradients on ``[B, n, K]`` right-hand sides."""
+    x = torch.zeros_like(b)
+    r = b.clone()
+    bn = _wnorm(b, weight).clamp_min(torch.finfo(b.dtype).tiny)
+    z = precond(r)
+    p = z.clone()
+    rz = (r * z).sum(dim=1)
+    it = 0
+    for it in range(1, maxiter + 1):
+        ap = matvec(p)
+        alpha = rz / (p * ap).sum(dim=1).where(rz != 0, torch.ones_like(rz))
+        x = x + alpha[:, None] * p
+        r = r - alpha[:, None] * ap
+        rel = _wnorm(r, weight) / bn
+        if bool((rel <= rtol).all()):
+            break
+        z = precond(r)
+        rz_new = (r * z).sum(dim=1)
+        beta = rz_new / rz.where(rz != 0, torch.ones_like(rz))
+        p = z + beta[:, None] * p
+        rz = rz_new
+    return x, KrylovInfo(it, _wnorm(b - matvec(x), weight) / bn)
+
+
+def bicgstab(matvec, precond, b: torch.Tensor, weight: torch.Tensor, x0: torch.Tensor | None = None,
+             rtol: float = 1e-10, maxiter: int = 2000):
+    """Right-preconditioned BiCGSTAB on ``[B, n, K]`` right-hand sides (members that converged freeze)."""
+    x = torch.zeros_like(b) if x0 is None else x0.clone()
+    r = b - matvec(x)
+    bn = _wnorm(b, weight).clamp_min(torch.finfo(b.dtype).tiny)
+    rhat = r.clone()
+    rho = alpha = omega = torch.ones(b.shape[0], b.shape[2], dtype=b.dtype, device=b.device)
+    v = p = torch.zeros_like(b)
+    it = 0
+
+    def safe(d):
+        return d.where(d.abs() > 0, torch.ones_like(d))
+
+    for it in range(1, maxiter + 1):
+        active = (_wnorm(r, weight) / bn > rtol).to(b.dtype)
+        if not bool(active.any()):
+            it -= 1
+            break
+        rho_new = (rhat * r).sum(dim=1)
+        beta = (rho_new / safe(rho)) * (alpha / safe(omega))
+        p = r + beta[:, None] * (p - omega[:, None] * v)
+        ph = precond(p)
+        v = matvec(ph)
+        alpha = rho_new / safe((rhat * v).sum(dim=1))
+        s = r - alpha[:, None] * v
+        sh = precond(s)
+        t = matvec(sh)
+        omega = (t * s).sum(dim=1) / safe((t * t).sum(dim=1))
+        step = alpha[:, None] * ph + omega[:, None] * sh
+        x = x + active[:, None] * step
+        r = torch.where(active[:, None] > 0, s - omega[:, None] * t, r)
+        rho = rho_new
+    return x, KrylovInfo(it, _wnorm(b - matvec(x), weight) / bn)
+
+
+def direct_solve(a: sp.spmatrix, b: np.ndarray) -> np.ndarray:
+    """Reference: scipy sparse direct solve (SuperLU) of ``a x = b`` (b [n] or [n, K])."""
+    lu = spla.splu(sp.csc_matrix(a), permc_spec="MMD_AT_PLUS_A")
+    return lu.solve(np.asarray(b, dtype=np.float64))
