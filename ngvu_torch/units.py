@@ -41,3 +41,10 @@ def cm3s_to_m3s(q):
 def m3s_to_cm3s(q):
     """Volume flow in m^3/s -> cm^3/s."""
     return q / CM3_TO_M3
+
+
+# Arterial network (cgs) <-> SI lumped-parameter units.
+PA_S_M3_TO_DYN_S_CM5 = 1e-5  # hydraulic resistance: 1 Pa s/m^3 = 1e-5 dyn s/cm^5
+M3_PA_TO_CM5_DYN = 1e5  # compliance: 1 m^3/Pa = 1e5 cm^5/dyn
+MPA_TO_DYNCM2 = 1e7  # Young's modulus: 1 MPa = 1e7 dyn/cm^2
+MPAS_TO_POISE = 1e-2  # viscosity: 1 mPa s = 0.01 P (g/(cm s))
