@@ -156,7 +156,7 @@ class EnsembleStore:
         names = [p.name for p in spec.member_params()]
         root.attrs.update({
             "title": f"ngvu-torch ensemble of model {spec.model}", "Conventions": "CF-1.11",
-            "spec": json.dumps(spec.resolved(), sort_keys=True, default=str), "spec_hash": spec.hash(),
+            "spec": json.dumps(spec.science(), sort_keys=True, default=str), "spec_hash": spec.hash(),
             "ngvu_torch_version": __version__, "seed": spec.seed, "model": spec.model,
             "chunk_size": spec.chunk_size,
             "salib_problem": json.dumps({"num_vars": len(names), "names": names,
