@@ -64,8 +64,8 @@ baseline_s = [0.05, 0.1]
 kind = "std"
 variable = "x"
 [qoi.crossings]
-kind = "release_rate"
-source = "up"
+kind = "event_rate"
+variable = "up"
 """
 
 
@@ -84,7 +84,8 @@ def _run(toy, name, **kw):
 def test_layout_metadata_and_qois(toy):
     spec, summary = _run(toy, "a")
     ds = xr.open_zarr(spec.out)
-    assert dict(ds.sizes) == {"member": 11, "unit": 3, "time": 31, "param": 2, "unit_param": 1}
+    assert dict(ds.sizes) == {"member": 11, "unit": 3, "time": 30, "param": 2, "unit_param": 1}
+    np.testing.assert_allclose(ds.time.values, np.arange(1, 31) * 0.01, rtol=1e-15)
     assert ds.x.dims == ("member", "unit", "time") and ds.peak_x.dims == ("member", "unit")
     assert ds.mean_x.dims == ("member",) and ds.sample.dims == ("member", "param")
     for v in list(ds.data_vars) + list(ds.coords):

@@ -63,8 +63,8 @@ class ToyModel:
     name = "toy"
     submodels = ("toy",)
     presets = ("paper",)
-    variables = {"x": ("uM", "toy state"), "x2": ("uM^2", "square of the toy state")}
-    release_counts = ("up",)
+    variables = {"x": ("uM", "toy state"), "x2": ("uM^2", "square of the toy state"),
+                 "up": ("1", "upward crossings of mu per record interval")}
 
     def run(self, params, request):
         m, u = request.member_ids.numel(), request.n_units
@@ -81,7 +81,7 @@ class ToyModel:
         x = x0.clone()
         status = torch.zeros(m, dtype=torch.int8, device=request.device)
         up = torch.zeros(m, u, dtype=torch.int64, device=request.device)
-        rec = [x]
+        rec, ups = [], []
         for n in range(n_rec * every):
             new = x + dt * (k * (mu - x) + growth * x * x) + sigma * dt**0.5 * noise[:, :, n]
             bad = torch.where(~torch.isfinite(new).all(1), st.NONFINITE,
@@ -92,10 +92,12 @@ class ToyModel:
             x = torch.where(live, new, x)
             if (n + 1) % every == 0:
                 rec.append(x)
+                ups.append(up)
+                up = torch.zeros_like(up)
         xs = torch.stack(rec, dim=-1)
-        t = torch.arange(n_rec + 1, **kw) * request.record_dt_ms * 1e-3
-        out = {"x": xs, "x2": xs * xs}
-        return RunResult(t, {v: out[v] for v in request.record}, status, {"up": up})
+        t = torch.arange(1, n_rec + 1, **kw) * request.record_dt_ms * 1e-3
+        out = {"x": xs, "x2": xs * xs, "up": torch.stack(ups, dim=-1).to(request.dtype)}
+        return RunResult(t, {v: out[v] for v in request.record}, status)
 
 
 def install_toy(monkeypatch, tmp_path):

@@ -1,7 +1,7 @@
 """Quantities of interest: reductions of recorded trajectories, computed on the run's device.
 
-A QoI reads one recorded variable x(t) ``[members, n_units, n_time]`` (or a release count) over a
-time window [t0, t1] (default: the whole run) and gives one value per unit ``(member, unit)``;
+A QoI reads one recorded variable x(t_k) ``[members, n_units, n_time]`` over the records whose time
+lies in a window [t0, t1] (default: the whole run) and gives one value per unit ``(member, unit)``;
 ``per = "member"`` averages that over the member's units ``(member,)``. Kinds:
 
 ==================  =====================================================  =============
@@ -13,7 +13,8 @@ std                 population standard deviation over t                   units
 final               x at the last record time in the window                units of x
 time_of_max         time of the first maximum (time to peak)               s
 dilation_percent    100 (max_window x - mean_baseline x) / mean_baseline x  %
-release_rate        release events of ``source`` per second of the run     1/s
+event_rate          sum_t x / (n dt_rec) for x = events per record interval  1/s
+                    (release rate from ``release_events_glu``, ...)
 ==================  =====================================================  =============
 """
 
@@ -25,16 +26,15 @@ import torch
 
 from ..errors import ConfigError
 
-KINDS = ("max", "min", "mean", "std", "final", "time_of_max", "dilation_percent", "release_rate")
-_KEYS = {"kind", "variable", "source", "per", "window_s", "baseline_s", "long_name"}
+KINDS = ("max", "min", "mean", "std", "final", "time_of_max", "dilation_percent", "event_rate")
+_KEYS = {"kind", "variable", "per", "window_s", "baseline_s", "long_name"}
 
 
 @dataclass(frozen=True)
 class QoI:
     name: str
     kind: str
-    variable: str | None  # recorded variable read (None for release_rate)
-    source: str | None  # release-count name (release_rate only)
+    variable: str  # recorded variable read
     per: str  # "unit" -> (member, unit); "member" -> (member,), mean over units
     window_s: tuple[float, float] | None
     baseline_s: tuple[float, float] | None
@@ -42,34 +42,32 @@ class QoI:
     long_name: str
 
     def as_dict(self) -> dict:
-        return {"kind": self.kind, "variable": self.variable, "source": self.source, "per": self.per,
+        return {"kind": self.kind, "variable": self.variable, "per": self.per,
                 "window_s": self.window_s, "baseline_s": self.baseline_s, "units": self.units}
 
     def dims(self) -> tuple[str, ...]:
         return ("member", "unit") if self.per == "unit" else ("member",)
 
-    def compute(self, time_s: torch.Tensor, variables: dict[str, torch.Tensor],
-                counts: dict[str, torch.Tensor], duration_s: float) -> torch.Tensor:
+    def compute(self, time_s: torch.Tensor, variables: dict[str, torch.Tensor], record_dt_s: float) -> torch.Tensor:
         """The QoI of one chunk: ``[members, n_units]`` or ``[members]``."""
-        if self.kind == "release_rate":
-            q = counts[self.source].to(time_s.dtype) / duration_s
-        else:
-            x, t = _window(variables[self.variable], time_s, self.window_s)
-            if self.kind == "max":
-                q = x.amax(dim=-1)
-            elif self.kind == "min":
-                q = x.amin(dim=-1)
-            elif self.kind == "mean":
-                q = x.mean(dim=-1)
-            elif self.kind == "std":
-                q = x.std(dim=-1, correction=0)
-            elif self.kind == "final":
-                q = x[..., -1]
-            elif self.kind == "time_of_max":
-                q = t[x.argmax(dim=-1)]
-            else:  # dilation_percent
-                base = _window(variables[self.variable], time_s, self.baseline_s)[0].mean(dim=-1)
-                q = 100.0 * (x.amax(dim=-1) - base) / base
+        x, t = _window(variables[self.variable], time_s, self.window_s)
+        if self.kind == "max":
+            q = x.amax(dim=-1)
+        elif self.kind == "min":
+            q = x.amin(dim=-1)
+        elif self.kind == "mean":
+            q = x.mean(dim=-1)
+        elif self.kind == "std":
+            q = x.std(dim=-1, correction=0)
+        elif self.kind == "final":
+            q = x[..., -1]
+        elif self.kind == "time_of_max":
+            q = t[x.argmax(dim=-1)]
+        elif self.kind == "event_rate":
+            q = x.sum(dim=-1) / (x.shape[-1] * record_dt_s)
+        else:  # dilation_percent
+            base = _window(variables[self.variable], time_s, self.baseline_s)[0].mean(dim=-1)
+            q = 100.0 * (x.amax(dim=-1) - base) / base
         return q.mean(dim=1) if self.per == "member" else q
 
 
@@ -93,7 +91,7 @@ def _interval(table: dict, key: str, duration_s: float, where: str):
 
 
 def parse_qoi(name: str, table: dict, model, duration_s: float, where: str) -> QoI:
-    """Validate one ``[qoi.<name>]`` table against the model's variables and release counts."""
+    """Validate one ``[qoi.<name>]`` table against the model's variables."""
     extra = sorted(set(table) - _KEYS)
     if extra:
         raise ConfigError(f"{where}: unknown key {extra[0]!r}; allowed: {', '.join(sorted(_KEYS))}")
@@ -105,27 +103,16 @@ def parse_qoi(name: str, table: dict, model, duration_s: float, where: str) -> Q
         raise ConfigError(f"{where}: per = {per!r}; allowed: unit, member")
     window = _interval(table, "window_s", duration_s, where)
     baseline = _interval(table, "baseline_s", duration_s, where)
-    variable, source = table.get("variable"), table.get("source")
-    if kind == "release_rate":
-        allowed = tuple(getattr(model, "release_counts", ()))
-        if source not in allowed:
-            raise ConfigError(f"{where}: source = {source!r}; model {model.name} counts releases of: "
-                              f"{', '.join(allowed) or 'nothing'}")
-        if variable is not None or window is not None or baseline is not None:
-            raise ConfigError(f"{where}: kind = 'release_rate' takes source only (counts over the whole run)")
-        units, long = "1/s", f"{source} release rate"
-    else:
-        if variable not in model.variables:
-            raise ConfigError(f"{where}: variable = {variable!r} is not a variable of model {model.name}; "
-                              f"allowed: {', '.join(model.variables)}")
-        if source is not None:
-            raise ConfigError(f"{where}: source = {source!r} applies to kind = 'release_rate' only")
-        if (kind == "dilation_percent") != (baseline is not None):
-            raise ConfigError(f"{where}: baseline_s = {table.get('baseline_s')!r}: kind = 'dilation_percent' "
-                              "needs baseline_s, other kinds take none")
-        vunits, vlong = model.variables[variable]
-        units = {"time_of_max": "s", "dilation_percent": "%"}.get(kind, vunits)
-        long = f"{kind} of {vlong}"
+    variable = table.get("variable")
+    if variable not in model.variables:
+        raise ConfigError(f"{where}: variable = {variable!r} is not a variable of model {model.name}; "
+                          f"allowed: {', '.join(model.variables)}")
+    if (kind == "dilation_percent") != (baseline is not None):
+        raise ConfigError(f"{where}: baseline_s = {table.get('baseline_s')!r}: kind = 'dilation_percent' "
+                          "needs baseline_s, other kinds take none")
+    vunits, vlong = model.variables[variable]
+    units = {"time_of_max": "s", "dilation_percent": "%", "event_rate": "1/s"}.get(kind, vunits)
+    long = f"{kind} of {vlong}"
     if per == "member":
         long += " (mean over units)"
-    return QoI(name, kind, variable, source, per, window, baseline, units, table.get("long_name", long))
+    return QoI(name, kind, variable, per, window, baseline, units, table.get("long_name", long))

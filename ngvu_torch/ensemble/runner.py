@@ -56,12 +56,10 @@ def run_chunk(spec, model, params, index: int) -> tuple[np.ndarray, dict[str, fl
     status = result.status.to(device=spec.device, dtype=torch.int8)
     t = result.time_s.to(**kw)
     ok = status == st.OK
-    outputs = {}
-    for name in spec.record:
-        outputs[name] = result.variables[name].to(**kw)
+    variables = {k: v.to(**kw) for k, v in result.variables.items()}
+    outputs = {name: variables[name] for name in spec.record}
     for q in spec.qois:
-        outputs[q.name] = q.compute(t, {k: v.to(**kw) for k, v in result.variables.items()},
-                                    result.release_counts, spec.duration_s)
+        outputs[q.name] = q.compute(t, variables, spec.record_dt_ms * 1e-3)
     outputs = {k: torch.where(ok.view((-1,) + (1,) * (v.dim() - 1)), v, torch.nan).cpu().numpy()
                for k, v in outputs.items()}
     times = store.time()

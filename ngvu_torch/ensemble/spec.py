@@ -52,6 +52,7 @@ from ..outputs import check_out_path
 from ..params import load_params
 from ..params.loader import ParamSet
 from .qoi import QoI, parse_qoi
+from .store import record_times
 from .sampling import SAMPLERS, Distribution, parse_distribution
 
 _TOP = {"model", "preset", "duration_s", "dt_ms", "n_units", "members", "seed", "chunk_size", "device",
@@ -298,6 +299,14 @@ def load_spec(path, *, members: int | None = None, chunk_size: int | None = None
             raise ConfigError(f"{qw}: must be a table with kind = ...")
         qois.append(parse_qoi(name, table, model, duration, qw))
 
+    times = record_times(duration, record_dt)
+    if not times.size:
+        raise ConfigError(f"{w}: [record] dt_ms = {record_dt!r} is longer than duration_s = {duration!r}")
+    for q in qois:
+        for key, win in (("window_s", q.window_s), ("baseline_s", q.baseline_s)):
+            if win is not None and not ((times >= win[0] - 1e-12) & (times <= win[1] + 1e-12)).any():
+                raise ConfigError(f"{w}: [qoi.{q.name}] {key} = {list(win)!r} holds no record time "
+                                  f"(every {record_dt:g} ms)")
     out = out if out is not None else _get(doc, "out", str, w, f"{path.stem}.zarr")
     check_out_path(out)
     return EnsembleSpec(

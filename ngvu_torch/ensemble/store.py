@@ -39,10 +39,13 @@ STATUS_FLAGS = {-1: "not_run", **st.NAMES}
 
 
 def record_times(duration_s: float, record_dt_ms: float) -> np.ndarray:
-    """Record grid (s): t_k = k dt_rec for k = 0 .. floor(T / dt_rec), the grid every model records on."""
+    """Record grid (s), the one every model records on: t_k = k dt_rec, k = 1 .. floor(T / dt_rec).
+
+    Record k holds the state at the end of interval k (event counts: the events within it).
+    """
     dt = record_dt_ms * 1e-3
     n = int(np.floor(duration_s / dt + 1e-9))
-    return np.arange(n + 1) * dt
+    return np.arange(1, n + 1) * dt
 
 
 def _zarr_member_chunk(chunk_size: int, bytes_per_member: int) -> int:
