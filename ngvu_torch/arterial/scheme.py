@@ -27,7 +27,7 @@ import torch
 class PackedGrid:
     """Slot layout of the vessels (``n_cells[v] = max(min_cells, round(L_v * cells_per_cm))``)."""
 
-    def __init__(self, lengths: torch.Tensor, cells_per_cm: float, min_cells: int = 2):
+    def __init__(self, lengths: torch.Tensor, cells_per_cm: float, min_cells: int = 1):
         n = [max(min_cells, int(round(float(L) * cells_per_cm))) for L in lengths]
         offsets = torch.tensor([0] + n[:-1]).cumsum(0) + 2 * torch.arange(len(n))
         self.n_cells = torch.tensor(n)

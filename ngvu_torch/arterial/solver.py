@@ -34,6 +34,18 @@ SITES = ("inlet", "mid", "outlet")
 
 
 @dataclass
+class StepFlows:
+    """Boundary flows of one step (cm^3/s): inflow [B], outlet Q* and venous outflow [B, n_terminals],
+    and the external node flows q0 + q1 P of the node balance [B, n_nodes] (junctions.py)."""
+
+    q_in: torch.Tensor
+    q_term: torch.Tensor
+    q_venous: torch.Tensor
+    q0: torch.Tensor
+    q1: torch.Tensor
+
+
+@dataclass
 class State:
     u: torch.Tensor  # [B, 2, slots] (A, Q) per slot
     star: torch.Tensor  # [B, 2, E] boundary (A*, Q*) of every vessel end: starts, then ends
@@ -48,10 +60,15 @@ class State:
 
 
 class ArterialModel:
-    """A batch of members on one network. ``outlets="rcr"`` or ``"matched"`` (R1 = Z0 to p = 0)."""
+    """A batch of members on one network. ``outlets="rcr"`` or ``"matched"`` (R1 = Z0 to p = 0).
+
+    Vessel v gets ``max(min_cells, round(L_v cells_per_cm))`` cells. ``compile=True`` fuses the step
+    with ``torch.compile`` (a one-off compilation of about a minute; several times faster per step).
+    """
 
     def __init__(self, net: Network, arterial: dict, members: int = 1, factors=None, cells_per_cm: float = 2.0,
-                 inflow=None, outlets: str = "rcr", newton_iters: int = 2, dtype=torch.float64, device="cpu"):
+                 inflow=None, outlets: str = "rcr", newton_iters: int = 2, min_cells: int = 1, compile: bool = False,
+                 dtype=torch.float64, device="cpu"):
         if not (0.0 < arterial["cfl"] <= 1.0):
             raise ConfigError(f"arterial.cfl = {arterial['cfl']!r}; MUSCL-Hancock is stable for 0 < CFL <= 1")
         if not (cells_per_cm > 0 and math.isfinite(cells_per_cm)):
@@ -66,7 +83,7 @@ class ArterialModel:
         self.period = self.inflow.period
         mv = member_vessels(net, arterial, members, factors, dtype, device)
         self.mv = mv
-        self.grid = g = PackedGrid(net.length, cells_per_cm)
+        self.grid = g = PackedGrid(net.length, cells_per_cm, min_cells)
         self.kappa_slot = g.per_slot(mv.kappa)
         self.scheme = MusclHancock(g, self.kappa_slot, g.per_slot(mv.friction))
         self.dx_slot = g.per_slot(g.dx).to(dtype=dtype, device=device)
@@ -89,6 +106,7 @@ class ArterialModel:
             self.wk = Windkessels.from_totals(mv.rt, mv.ct, z0, pv_t, net.terminals + 1)
         else:
             self.wk = Windkessels(z0, torch.zeros_like(z0), mv.ct, pv_t)
+        self._step = torch.compile(self._step_tensors, dynamic=False) if compile else self._step_tensors
 
     # ---- states -------------------------------------------------------------------------------
     def initial_state(self, kind: str = "steady") -> State:
@@ -121,31 +139,33 @@ class ArterialModel:
     def step(self, s: State, t_half: torch.Tensor, dt: torch.Tensor):
         """Advance all members by their ``dt`` [B, 1]; the inflow is evaluated at ``t_half`` [B].
 
-        Returns the new state and the boundary flows over the step: inflow [B], outlet Q* and venous
-        outflow [B, n_terminals] (cm^3/s).
+        Returns the new state and :class:`StepFlows` (cm^3/s) over the step.
         """
+        u, star, p, pc, *flows = self._step(s.u, s.star, s.p_node, s.pc, t_half, dt)
+        return State(u, star, p, pc), StepFlows(*flows)
+
+    def _step_tensors(self, u, star, p_node, pc, t_half, dt):
         cp = self.coupling
         q_in = self.inflow(t_half) * self.mv.inflow_scale
-        q0 = torch.zeros_like(s.p_node)
-        q1 = torch.zeros_like(s.p_node)
+        q0 = torch.zeros_like(p_node)
+        q1 = torch.zeros_like(p_node)
         q0[:, self.net.inflow_node] = q_in
-        w0, w1, wa, wb = self.wk.boundary_terms(s.pc, dt)
+        w0, w1, wa, wb = self.wk.boundary_terms(pc, dt)
         q0[:, self.term_node] = w0
         q1[:, self.term_node] = w1
-        solved = {}
+        p_new = []
 
         def boundary(a_end, q_end):
             c = wave_speed(a_end, cp.a0, cp.c0)
             w = q_end / a_end + cp.sign * 4.0 * c
-            a, q, p = cp.solve(w, s.star[:, 0], s.p_node, q0, q1, self.newton_iters)
-            solved.update(p=p, q=q, q0=q0, q1=q1)
+            a, q, p = cp.solve(w, star[:, 0], p_node, q0, q1, self.newton_iters)
+            p_new.append(p)
             return a, q
 
-        u, star = self.scheme.step(s.u, dt, s.star, boundary)
+        u, star = self.scheme.step(u, dt, star, boundary)
         q_term = star[:, 1, self.term_end]
-        pc, q_ven = self.wk.advance(s.pc, q_term, wa, wb, dt)
-        self.last_solve = solved
-        return State(u, star, solved["p"], pc), q_in, q_term, q_ven
+        pc, q_ven = self.wk.advance(pc, q_term, wa, wb, dt)
+        return u, star, p_new[0], pc, q_in, q_term, q_ven, q0, q1
 
     def max_speed(self, s: State) -> torch.Tensor:
         """max over real cells of (|u| + c)/dx per member [B] (1/s)."""
@@ -200,7 +220,8 @@ def _rel_change(new, old):
 def simulate(network: Network | str | None = None, *, members: int = 1, overrides=None, factors=None,
              beats: int = 30, tol: float = 1e-3, cells_per_cm: float = 2.0, init: str = "steady",
              inflow=None, windkessel: str = "calibrated", outlets: str = "rcr", samples_per_beat: int = 100,
-             min_beats: int = 2, dtype=torch.float64, device="cpu", progress: bool = False) -> ArterialResult:
+             min_beats: int = 2, compile: bool = False, dtype=torch.float64, device="cpu",
+             progress: bool = False) -> ArterialResult:
     """Run ``members`` realisations until periodic (or ``beats`` beats) and return the last beat.
 
     ``overrides``: dotted ``arterial.NAME`` values (see params/arterial.toml); ``factors``: per-member
@@ -215,7 +236,8 @@ def simulate(network: Network | str | None = None, *, members: int = 1, override
         raise ConfigError(f"samples_per_beat = {samples_per_beat!r}; must be an integer >= 4")
     net = network if isinstance(network, Network) else load_network(network, windkessel)
     arterial = load_params(["arterial"], overrides=overrides).values("arterial")
-    model = ArterialModel(net, arterial, members, factors, cells_per_cm, inflow, outlets, dtype=dtype, device=device)
+    model = ArterialModel(net, arterial, members, factors, cells_per_cm, inflow, outlets, compile=compile,
+                          dtype=dtype, device=device)
     return run(model, beats=beats, tol=tol, init=init, samples_per_beat=samples_per_beat, min_beats=min_beats,
                progress=progress)
 
@@ -266,7 +288,8 @@ def run(model: ArterialModel, beats: int, tol: float, init: str = "steady", samp
                         flow[k, ..., j // m_list[k]], pres[k, ..., j // m_list[k]] = q_s[k], p_s[k]
                         lam_beat[k] = torch.maximum(lam_beat[k], lam_s[k])
             t_half = t0 + (j + 0.5) * dt[:, 0]
-            new, q_in, q_term, q_ven = model.step(s, t_half, dt)
+            new, fl = model.step(s, t_half, dt)
+            q_term = fl.q_term
             if uniform:
                 s = new
                 vol_out += dt * q_term
