@@ -169,7 +169,7 @@ class CoupledFlow:
         return rhs, q_in
 
     # -- solves ------------------------------------------------------------------------------
-    def solve(self, radii, method: str = "krylov", rtol: float = 1e-12, maxiter: int = 3000) -> FlowSolution:
+    def solve(self, radii, method: str = "krylov", rtol: float = 1e-10, maxiter: int = 3000) -> FlowSolution:
         """Pressures and derived quantities for radii ``[B, n_seg]`` (m)."""
         radii = self.check_radii(radii)
         a = self.matrix(radii)

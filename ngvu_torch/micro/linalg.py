@@ -135,29 +135,36 @@ def _wnorm(r, w):
     return torch.linalg.vector_norm(r * w[..., None], dim=1)
 
 
-def cg(matvec, precond, b: torch.Tensor, weight: torch.Tensor, rtol: float = 1e-12, maxiter: int = 2000):
-    """Preconditioned conjugate gradients on ``[B, n, K]`` right-hand sides."""
+def cg(matvec, precond, b: torch.Tensor, weight: torch.Tensor, rtol: float = 1e-12, maxiter: int = 2000,
+       restarts: int = 5):
+    """Preconditioned conjugate gradients on ``[B, n, K]`` right-hand sides.
+
+    When the recursive residual meets ``rtol`` the true residual is recomputed; if rounding made
+    them differ (badly scaled systems), CG restarts from the current iterate (iterative refinement).
+    """
     x = torch.zeros_like(b)
-    r = b.clone()
     bn = _wnorm(b, weight).clamp_min(torch.finfo(b.dtype).tiny)
-    z = precond(r)
-    p = z.clone()
-    rz = (r * z).sum(dim=1)
-    it = 0
-    for it in range(1, maxiter + 1):
-        ap = matvec(p)
-        alpha = rz / (p * ap).sum(dim=1).where(rz != 0, torch.ones_like(rz))
-        x = x + alpha[:, None] * p
-        r = r - alpha[:, None] * ap
-        rel = _wnorm(r, weight) / bn
-        if bool((rel <= rtol).all()):
+    total = 0
+    for _ in range(restarts + 1):
+        r = b - matvec(x)
+        if bool((_wnorm(r, weight) / bn <= rtol).all()):
             break
         z = precond(r)
-        rz_new = (r * z).sum(dim=1)
-        beta = rz_new / rz.where(rz != 0, torch.ones_like(rz))
-        p = z + beta[:, None] * p
-        rz = rz_new
-    return x, KrylovInfo(it, _wnorm(b - matvec(x), weight) / bn)
+        p = z.clone()
+        rz = (r * z).sum(dim=1)
+        for _ in range(maxiter):
+            total += 1
+            ap = matvec(p)
+            alpha = rz / (p * ap).sum(dim=1).where(rz != 0, torch.ones_like(rz))
+            x = x + alpha[:, None] * p
+            r = r - alpha[:, None] * ap
+            if bool((_wnorm(r, weight) / bn <= rtol).all()):
+                break
+            z = precond(r)
+            rz_new = (r * z).sum(dim=1)
+            p = z + (rz_new / rz.where(rz != 0, torch.ones_like(rz)))[:, None] * p
+            rz = rz_new
+    return x, KrylovInfo(total, _wnorm(b - matvec(x), weight) / bn)
 
 
 def bicgstab(matvec, precond, b: torch.Tensor, weight: torch.Tensor, x0: torch.Tensor | None = None,

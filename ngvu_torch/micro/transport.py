@@ -113,6 +113,8 @@ class OxygenTransport:
     def _pieces(self, sol: FlowSolution, radii: torch.Tensor):
         """Advection entries [B, 4E] (acting on C(P)), diffusion entries [B, 4E], outlet diag [B, n1],
         inlet source [B, n1]."""
+        if sol.flow.shape[0] != radii.shape[0]:
+            raise ConfigError(f"oxygen: flow solution has {sol.flow.shape[0]} members, radii {radii.shape[0]}")
         q = sol.flow
         qp, qm = q.clamp_min(0), (-q).clamp_min(0)
         # rows [i, j, i, j], cols [i, i, j, j]: F_e = Q+ C_i - Q- C_j leaves i, enters j
