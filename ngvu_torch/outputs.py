@@ -40,5 +40,5 @@ def write_dataset(ds: xr.Dataset, path, config: dict | None = None) -> Path:
         ds.attrs["config"] = json.dumps(config, sort_keys=True, default=str)
     if p.exists():
         shutil.rmtree(p)
-    ds.to_zarr(p, mode="w", zarr_format=3, consolidated=False)
+    ds.to_zarr(p, mode="w", zarr_format=3, consolidated=True)
     return p

@@ -55,3 +55,27 @@ class StateSchema:
         for i, n in enumerate(self.names):
             y[i] = torch.as_tensor(values[n], dtype=dtype, device=device)
         return y
+
+
+class Rows:
+    """Attribute access to named rows of a ``[n, batch]`` tensor (``rows.ca`` is ``t[idx['ca']]``).
+
+    ``prefix`` selects a block: ``Rows(y, idx, 'glu_').c`` is row ``glu_c``. Under ``torch.compile``
+    the lookups are resolved at trace time.
+    """
+
+    def __init__(self, t: torch.Tensor, idx: dict[str, int], prefix: str = ""):
+        self.t, self.idx, self.prefix = t, idx, prefix
+
+    def __getattr__(self, name: str) -> torch.Tensor:
+        if name in ("t", "idx", "prefix"):
+            raise AttributeError(name)
+        key = self.prefix + name
+        if key not in self.idx:
+            raise AttributeError(f"no row {key!r}")
+        return self.t[self.idx[key]]
+
+
+def prefixed(prefix: str, variables) -> tuple[Var, ...]:
+    """Copies of ``variables`` with names ``prefix + name``."""
+    return tuple(Var(prefix + v.name, v.units, v.lo, v.hi, v.long_name) for v in variables)

@@ -1,0 +1,39 @@
+"""Exponential (Rush-Larsen) updates and the shared safe helpers for removable singularities.
+
+Every continuous state is written as ``dx/dt = a - b x`` with ``a``, ``b`` evaluated at the step
+start (``b = 0`` for states without a linear self term). One step of length ``dt`` is then the exact
+solution with frozen ``a``, ``b``:
+
+    x(t + dt) = x + (a - b x) * dt * phi1(b dt),   phi1(z) = (1 - exp(-z)) / z
+
+which is the Rush-Larsen update for gates (a = alpha, b = alpha + beta), exponential Euler for
+conductance-based membranes and forward Euler where ``b = 0`` (Rush & Larsen 1978; Sundnes et al.
+2009). The same ``(a, b)`` pair gives the right-hand side ``a - b x`` for RK4/dopri5 cross-checks.
+"""
+
+import torch
+
+
+def phi1(z: torch.Tensor) -> torch.Tensor:
+    """``(1 - exp(-z)) / z`` with the limit 1 at z = 0 (series for |z| < 1e-4)."""
+    small = z.abs() < 1e-4
+    zs = torch.where(small, torch.ones_like(z), z)
+    return torch.where(small, 1.0 - 0.5 * z + z * z / 6.0, -torch.expm1(-zs) / zs)
+
+
+def exp_step(x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, dt: float) -> torch.Tensor:
+    """Exact step of ``dx/dt = a - b x`` over ``dt`` with frozen ``a``, ``b``."""
+    return x + (a - b * x) * (dt * phi1(b * dt))
+
+
+def vtrap(x: torch.Tensor, y: float) -> torch.Tensor:
+    """``x / (exp(x / y) - 1)`` with its limit ``y`` at x = 0 (HH alpha_n, alpha_m singularities)."""
+    small = (x / y).abs() < 1e-6
+    xs = torch.where(small, torch.ones_like(x), x)
+    return torch.where(small, y * (1.0 - 0.5 * x / y), xs / torch.expm1(xs / y))
+
+
+def hill(x: torch.Tensor, k, n) -> torch.Tensor:
+    """``x^n / (x^n + k^n)`` for x >= 0 (negative x counts as 0)."""
+    xn = x.clamp(min=0.0) ** n
+    return xn / (xn + k**n)
