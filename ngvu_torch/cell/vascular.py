@@ -1,0 +1,287 @@
+"""The vascular block of the 0D NGVU unit: astrocyte endfoot and perivascular K+, SMC/EC, NO
+pathway, cross-bridges and the Kelvin-Voigt wall, composed into one stiff ODE system
+dy/dt = f(y; p, inputs) stepped by the batched Rosenbrock step of :mod:`ngvu_torch.integrate.implicit`.
+
+Interface (used by the unit composition, ``ngvu_torch/cell/unit.py``)::
+
+    v = Vascular(params, preset)            # preset: paper | seed | dormanns2015 | dormanns2016
+    v.schema                                # StateSchema: names, units, physical ranges (33 rows)
+    v.input_names                           # ca_astro (uM), glu_cleft (mM), p_transmural (Pa), wss (Pa),
+                                            # k_input (-), cotransport (-): each [batch] or [1],
+                                            # time-averaged over the slow step by the caller
+    p = v.param_table(batch, per_member=None, dtype=..., device=...)   # [n_param, batch|1]
+    y = v.init_state(p, radius_um)          # [n_state, batch]; paper: resting state, R0_pas calibrated
+    v.rhs(y, p, inputs)                     # dy/dt per second
+    v.step(y, p, inputs, dt_s)              # one L-stable ROS2 step (stable at tens of ms)
+    y, status = v.advance(y, p, inputs, dt_s, status)   # step + freeze failed members (status codes)
+    v.observables(y)                        # radius (um), ca_smc, ca_ec, ip3_smc, ip3_ec (uM), v_smc, v_ec
+                                            # (mV), no_smc, cgmp_smc (uM), f_r (-), k_perivascular (mM)
+
+Missing inputs take :meth:`Vascular.default_inputs` (astrocytic Ca ``smc_ec.ca_astro_rest``, no
+glutamate, ``wall.P_T``, no imposed shear stress, no K+ stimulus). The wall shear stress seen by eNOS
+is ``wss + nitric_oxide.wss_radius_factor R dP/L``: a coupled network should pass ``wss`` and set the
+factor to 0.
+
+Presets differ only in parameter values (``params/presets/*.toml``; docs/vascular.md lists every
+difference) and in the initial state: ``paper`` starts at its resting state with R0_pas calibrated so
+that the resting radius equals ``radius_um``; ``seed`` starts from the seed code's ``InitCond.m``;
+``dormanns2015``/``dormanns2016`` from the Dormanns ``InitCond.m`` (with the NO switches folded in).
+:class:`DormannsProtocol` gives the K+ (and glutamate) stimuli of those papers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..errors import ConfigError
+from ..integrate import status as st
+from ..integrate.implicit import ros2_step, ros2_step_guarded
+from ..params.loader import ParamSet
+from ..units import pa_to_mmhg
+from . import crossbridge, endfoot, nitric_oxide, smc_ec, wall
+
+SUBMODELS = ("smc_ec", "endfoot", "crossbridge", "wall", "nitric_oxide")
+PRESETS = ("paper", "seed", "dormanns2015", "dormanns2016")
+INPUT_NAMES = ("ca_astro", "glu_cleft", "p_transmural", "wss", "k_input", "cotransport")
+SCHEMA = endfoot.SCHEMA + smc_ec.SCHEMA + crossbridge.SCHEMA + wall.SCHEMA + nitric_oxide.SCHEMA
+SWITCHES = ("smc_ec.uptake_astro", "endfoot.bk_cleft", "crossbridge.ca_astro_drive", "wall.constant_area",
+            "nitric_oxide.buffer_influx", "nitric_oxide.wss_typos", "nitric_oxide.pde_linear")
+
+_ASTRO_IC = {"r_k": 0.061, "n_na_k": 0.99796, "n_k_k": 5.52782, "n_hco3_k": 0.58804, "n_cl_k": 0.32879,
+             "n_na_s": 4.301041, "n_k_s": 0.0807, "n_hco3_s": 0.432552, "k_p": 3000.0, "w_k": 0.1815e-3}
+# Dormanns 2015/2016 InitCond.m (envy-you); NO-pathway values multiplied by the code's switches.
+_DORMANNS_IC = _ASTRO_IC | {
+    "ca_smc": 0.1649, "s_smc": 1.361, "v_smc": -50.3, "w_smc": 0.234, "ip3_smc": 0.45,
+    "ca_ec": 0.5628, "s_ec": 0.8392, "v_ec": -65.24, "ip3_ec": 1.35, "mp": 0.25, "amp": 0.25, "am": 0.25,
+    "ca_n": 1e-4, "nnos": 0.3, "no_n": 0.1, "no_k": 0.1, "no_smc": 0.05, "no_ec": 0.05, "cgmp_smc": 12.0,
+    "enos": 0.7, "e_b": 1.0 / 3.0, "e_6c": 1.0 / 3.0}
+# Seed code InitCond.m (seed_ngvu_initial_conditions.toml)
+_SEED_IC = _ASTRO_IC | {
+    "ca_smc": 0.1, "s_smc": 0.1, "v_smc": -60.0, "w_smc": 0.1, "ip3_smc": 0.1,
+    "ca_ec": 0.1, "s_ec": 0.1, "v_ec": -75.0, "ip3_ec": 0.1, "mp": 0.25, "amp": 0.25, "am": 0.25,
+    "ca_n": 0.1, "nnos": 0.29521, "no_n": 0.0907, "no_k": 0.0907, "no_smc": 0.045, "no_ec": 0.045,
+    "cgmp_smc": 8.0, "enos": 0.7017, "e_b": 1.0, "e_6c": 0.0}
+OBSERVABLES = {
+    "radius": ("um", "vessel radius"), "ca_smc": ("uM", "SMC Ca"), "ca_ec": ("uM", "EC Ca"),
+    "ip3_smc": ("uM", "SMC IP3"), "ip3_ec": ("uM", "EC IP3"), "v_smc": ("mV", "SMC membrane potential"),
+    "v_ec": ("mV", "EC membrane potential"), "no_smc": ("uM", "SMC NO"), "cgmp_smc": ("uM", "SMC cGMP"),
+    "f_r": ("1", "active cross-bridge fraction F_r"), "k_perivascular": ("mM", "perivascular K+"),
+}
+
+
+class Vascular:
+    """Batched vascular block (see the module docstring for the interface)."""
+
+    schema = SCHEMA
+    input_names = INPUT_NAMES
+    submodels = SUBMODELS
+
+    def __init__(self, params: ParamSet, preset: str):
+        if preset not in PRESETS:
+            raise ConfigError(f"unknown vascular preset {preset!r}; allowed: {', '.join(PRESETS)}")
+        if params.preset != preset:
+            raise ConfigError(f"parameters were loaded for preset {params.preset!r} but the vascular block "
+                              f"was asked for preset {preset!r}; load them with preset={preset!r}")
+        self.params, self.preset = params, preset
+        self.param_names = tuple(n for n in params if n.split(".", 1)[0] in SUBMODELS)
+        short = [n.split(".", 1)[1] for n in self.param_names]
+        if len(set(short)) != len(short):
+            raise ConfigError("vascular parameter short names must be unique across sub-models")
+        self._short = tuple(short)
+        self._idx = {n: i for i, n in enumerate(self.param_names)}
+        self._check(params)
+
+    # ------------------------------------------------------------------ parameters
+    @staticmethod
+    def _check(params: ParamSet):
+        v = params.value
+        for name in SWITCHES:
+            if v(name) not in (0.0, 1.0):
+                raise ConfigError(f"{name} = {v(name)!r} is a switch; allowed: 0 or 1")
+        if v("nitric_oxide.nmda_sign") not in (-1.0, 1.0):
+            raise ConfigError(f"nitric_oxide.nmda_sign = {v('nitric_oxide.nmda_sign')!r}; allowed: -1 or +1")
+        if v("wall.E_act") < v("wall.E_pas"):
+            raise ConfigError(f"wall.E_act = {v('wall.E_act')!r} Pa is below wall.E_pas = {v('wall.E_pas')!r} Pa; "
+                              "an activated wall must not be softer than the passive one")
+        fmax = v("crossbridge.K3") / (v("crossbridge.K3") + v("crossbridge.K4"))
+        if v("crossbridge.F_r_max") < 1.0 and abs(v("crossbridge.F_r_max") - fmax) > 1e-9:
+            raise ConfigError(f"crossbridge.F_r_max = {v('crossbridge.F_r_max')!r} is inconsistent with "
+                              f"K3/(K3 + K4) = {fmax:g}, the maximum of AMp + AM; allowed: {fmax:g} or 1 (unnormalised)")
+        if v("endfoot.R_tot") * 1e6 <= _ASTRO_IC["r_k"]:
+            raise ConfigError(f"endfoot.R_tot = {v('endfoot.R_tot')!r} m leaves no synaptic cleft beside the "
+                              f"astrocyte width {_ASTRO_IC['r_k']} um; allowed: > {_ASTRO_IC['r_k'] * 1e-6:g} m")
+        if v("nitric_oxide.r_l_fixed") == 0.0 and v("nitric_oxide.lumen_radius_scale") == 0.0:
+            raise ConfigError("nitric_oxide.r_l_fixed and nitric_oxide.lumen_radius_scale are both 0: the "
+                              "luminal NO loss 4 D NO_j/r_l^2 needs r_l > 0")
+
+    def param_table(self, batch: int | None = None, per_member=None, dtype=torch.float64, device="cpu"):
+        """``[n_param, batch|1]`` rows in the order of :attr:`param_names` (dotted names in ``per_member``)."""
+        return self.params.table(self.param_names, batch, per_member, dtype=dtype, device=device)
+
+    def _q(self, p):
+        return dict(zip(self._short, p))
+
+    def row(self, p, name: str):
+        """Parameter row of dotted ``name``."""
+        return p[self._idx[name]]
+
+    # ------------------------------------------------------------------ inputs
+    def default_inputs(self, p) -> dict[str, torch.Tensor]:
+        """Resting inputs (shape ``[1]`` or ``[batch]`` like ``p``)."""
+        zero = torch.zeros_like(self.row(p, "wall.P_T"))
+        return {"ca_astro": self.row(p, "smc_ec.ca_astro_rest"), "glu_cleft": zero,
+                "p_transmural": self.row(p, "wall.P_T"), "wss": zero, "k_input": zero, "cotransport": zero}
+
+    def _inputs(self, p, inputs):
+        unknown = set(inputs or {}) - set(INPUT_NAMES)
+        if unknown:
+            raise ConfigError(f"unknown vascular input(s) {sorted(unknown)}; allowed: {', '.join(INPUT_NAMES)}")
+        return self.default_inputs(p) | dict(inputs or {})
+
+    # ------------------------------------------------------------------ dynamics
+    def rhs(self, y, p, inputs=None):
+        """dy/dt (per second) of the ``[n_state, batch]`` state for inputs held constant."""
+        u = self._inputs(p, inputs)
+        q = self._q(p)
+        s = dict(zip(SCHEMA.names, y))
+        c_w = nitric_oxide.bk_shift(s["cgmp_smc"], q)
+        radius = s["radius"]
+        stress = pa_to_mmhg(u["p_transmural"]) * radius / wall.thickness(radius, q)
+        d, j_kir = smc_ec.rates(s, q, s["k_p"], stress, u["ca_astro"], c_w)
+        d |= endfoot.rates(s, q, j_kir, u["k_input"], u["cotransport"])
+        d |= crossbridge.rates(s, q, s["ca_smc"], u["ca_astro"], s["cgmp_smc"])
+        d |= wall.rates(s, q, crossbridge.active_fraction(s, q), u["p_transmural"])
+        d |= nitric_oxide.rates(s, q, u["glu_cleft"], s["ca_ec"], radius, u["wss"], q["Farad"], q["R_gas"])
+        return torch.stack([d[n].expand(y.shape[1:]) for n in SCHEMA.names])
+
+    def step(self, y, p, inputs=None, dt_s: float = 0.05):
+        """One L-stable ROS2 step of ``dt_s`` seconds with the inputs held (time-averaged) over it.
+
+        A column that the step would take out of its physical range is redone with substeps
+        (:func:`ngvu_torch.integrate.implicit.ros2_step_guarded`)."""
+        u = self._inputs(p, inputs)
+        width = y.shape[1]
+
+        def make_f(idx):
+            if idx is None:
+                return lambda z: self.rhs(z, p, u)
+            pick = {k: (v[idx] if v.numel() == width > 1 else v) for k, v in u.items()}
+            pp = p[:, idx] if p.shape[1] == width > 1 else p
+            return lambda z: self.rhs(z, pp, pick)
+
+        return ros2_step_guarded(make_f, y, dt_s, lambda z: self.status(z) == st.OK)
+
+    def status(self, y):
+        """Per-column status codes (:mod:`ngvu_torch.integrate.status`) of ``y``."""
+        lo, hi = SCHEMA.bounds(y.dtype, y.device)
+        return st.check_state(y, lo, hi)
+
+    def advance(self, y, p, inputs, dt_s, status):
+        """Step, then freeze every column whose status is not OK (its state stays at the last good value)."""
+        y_new = self.step(y, p, inputs, dt_s)
+        status = torch.where(status == st.OK, self.status(y_new), status)
+        return torch.where(status == st.OK, y_new, y), status
+
+    def observables(self, y) -> dict[str, torch.Tensor]:
+        s = SCHEMA.as_dict(y)
+        q = self._q(self.param_table(dtype=y.dtype, device=y.device))
+        out = {k: s[k] for k in ("radius", "ca_smc", "ca_ec", "ip3_smc", "ip3_ec", "v_smc", "v_ec", "no_smc", "cgmp_smc")}
+        out["f_r"] = crossbridge.active_fraction(s, q)
+        out["k_perivascular"] = s["k_p"] * 1e-3
+        return out
+
+    # ------------------------------------------------------------------ initial state
+    def init_state(self, p, radius_um, inputs=None):
+        """Initial ``[n_state, batch]`` state for units of initial/segment radius ``radius_um`` (um)."""
+        r = torch.as_tensor(radius_um, dtype=p.dtype, device=p.device).reshape(-1)
+        if r.numel() == 0 or not bool(torch.isfinite(r).all()) or bool((r <= 0).any()):
+            bad = r[~torch.isfinite(r) | (r <= 0)]
+            raise ConfigError(f"radius_um = {float(bad[0]) if bad.numel() else 'empty'!r}: every unit needs a "
+                              "finite radius > 0 um")
+        batch = max(r.numel(), p.shape[1])
+        ic = dict(_SEED_IC if self.preset == "seed" else _DORMANNS_IC)
+        if self.preset == "dormanns2015":  # no NO pathway: no sGC activity, K2 = K5 = 0.5, c_w = 0
+            ic |= {k: 0.0 for k in ("nnos", "no_n", "no_k", "no_smc", "no_ec", "cgmp_smc", "enos", "e_6c")}
+            ic |= {"e_b": 1.0, "ca_n": self.params.value("nitric_oxide.Ca_rest_n")}
+        elif self.preset == "dormanns2016":  # the code's nNOS/eNOS/cGMP switches
+            nos_n = (self.row(p, "nitric_oxide.V_maxNOS") > 0).to(p.dtype)
+            nos_j = ((self.row(p, "nitric_oxide.K_dis") + self.row(p, "nitric_oxide.g_max")) > 0).to(p.dtype)
+            ic |= {"nnos": 0.3 * nos_n, "enos": 0.7 * nos_j, "cgmp_smc": 12.0 * torch.maximum(nos_n, nos_j)}
+        ic |= {"radius": r.expand(batch), "r0_pas": self.row(p, "wall.R0_pas")}
+        y = SCHEMA.stack({k: torch.as_tensor(v, dtype=p.dtype, device=p.device).expand(batch)
+                          for k, v in ic.items()}, batch, dtype=p.dtype, device=p.device)
+        if self.preset == "paper":
+            y = self._rest(y, p.expand(-1, batch), inputs)
+        return y
+
+    def _rest(self, y, p, inputs):
+        """Resting state at the given radius: clamp R, relax the rest to steady state by L-stable steps of
+        growing length (pseudo-transient continuation), then calibrate R0_pas (:func:`wall.calibrated_r0_pas`)."""
+        u = self._inputs(p, inputs)
+        keep = torch.ones(len(SCHEMA), 1, dtype=y.dtype, device=y.device)
+        keep[SCHEMA.idx["radius"]] = 0.0
+
+        def f(z):
+            return self.rhs(z, p, u) * keep
+
+        for k in range(80):
+            y = ros2_step(f, y, min(0.05 * 1.25**k, 200.0))
+        scale = y.abs().clamp_min(1e-3)
+        res = (f(y).abs() / scale).max(dim=0).values
+        if not bool(torch.isfinite(y).all()) or bool((res > 1e-6).any()):
+            b = int(torch.argmax(torch.nan_to_num(res, nan=math.inf)))
+            raise ConfigError(f"paper preset: no steady resting state for unit {b} (relative residual "
+                              f"{float(res[b]):.3g} /s); the parameters (e.g. smc_ec.J_PLC = "
+                              f"{float(self.row(p, 'smc_ec.J_PLC').reshape(-1)[0]):g} uM/s) give an oscillating or "
+                              "unstable rest, which cannot be calibrated to the segment radius")
+        q = self._q(p)
+        s = SCHEMA.as_dict(y)
+        y = y.clone()
+        y[SCHEMA.idx["r0_pas"]] = wall.calibrated_r0_pas(
+            s["radius"], crossbridge.active_fraction(s, q), u["p_transmural"].expand_as(s["radius"]), q)
+        return y
+
+
+def smooth_pulse(t, t_on, t_off, ramp):
+    """Dormanns/de Kock smooth pulse: (tanh((t - t_on)/ramp) - tanh((t - t_off)/ramp))/2."""
+    return 0.5 * (math.tanh((t - t_on) / ramp) - math.tanh((t - t_off) / ramp))
+
+
+class DormannsProtocol:
+    """Stimulus protocols of Dormanns et al. 2015 and 2016 (envy-you ``getRef.m``).
+
+    Neuronal K+ input f(t): Ostby gamma pulse F_input 30 x (1 - x)^4 x, x = (t - t0)/10 s on
+    [t0, t0 + 10 s]; f = -F_input on (t0 + L, t0 + 10 s + L); co-transporters on from t0 to
+    t0 + 10 s + L (smooth pulse, 0.5 ms ramps). 2015: t0 = 200 s, L = 200 s. 2016: t0 = 400 s,
+    L = 200 s, plus cleft glutamate 1846 uM as a smooth pulse over [400, 600] s (ramp ``glu_ramp_s``;
+    the 2016 ramp is not in the available code, 1 s is our choice). Inputs are averaged over each
+    step with ``n_sub`` midpoint samples.
+    """
+
+    def __init__(self, year: int, f_input: float = 2.5, glu_uM: float = 1846.0, glu_ramp_s: float = 1.0,
+                 n_sub: int = 16):
+        if year not in (2015, 2016):
+            raise ConfigError(f"Dormanns protocol year {year!r}; allowed: 2015, 2016")
+        self.t0, self.length = (200.0, 200.0) if year == 2015 else (400.0, 200.0)
+        self.year, self.f_input, self.glu_mm, self.glu_ramp, self.n_sub = year, f_input, glu_uM * 1e-3, glu_ramp_s, n_sub
+
+    def point(self, t: float) -> dict[str, float]:
+        t0, t1 = self.t0, self.t0 + 10.0
+        if t0 <= t <= t1:
+            x = (t - t0) / 10.0
+            f = self.f_input * 30.0 * (1.0 - x) ** 4 * x
+        elif t0 + self.length < t < t1 + self.length:
+            f = -self.f_input
+        else:
+            f = 0.0
+        out = {"k_input": f, "cotransport": smooth_pulse(t, t0, t1 + self.length, 5e-4)}
+        if self.year == 2016:
+            out["glu_cleft"] = self.glu_mm * smooth_pulse(t, 400.0, 600.0, self.glu_ramp)
+        return out
+
+    def window(self, t: float, dt: float, like: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Inputs averaged over [t, t + dt], as tensors shaped like ``like``."""
+        pts = [self.point(t + (k + 0.5) * dt / self.n_sub) for k in range(self.n_sub)]
+        return {k: torch.full_like(like, sum(x[k] for x in pts) / self.n_sub) for k in pts[0]}
