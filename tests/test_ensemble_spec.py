@@ -49,6 +49,8 @@ def test_good_spec_resolves_defaults(toy):
     assert s.resolved()["params"]["toy.k"] == {"dist": "uniform", "low": 1.0, "high": 5.0, "per": "member",
                                                "unit": "1/s"}
     assert s.resolved()["parameter_values"]["toy.mu"] == 1.0
+    with_inputs = load_spec(_spec(toy, GOOD.replace("[sampler]", "[inputs]\nradius_um = 4.5\n[sampler]")))
+    assert with_inputs.inputs == {"radius_um": (4.5, 4.5)} and with_inputs.hash() != s.hash()
     # layout does not enter the hash; science does
     assert load_spec(_spec(toy, GOOD), chunk_size=1).hash() == s.hash()
     assert load_spec(_spec(toy, GOOD), members=16).hash() != s.hash()
@@ -82,6 +84,8 @@ BAD = [
     ('duration_s = 0.2', 'duration_s = "long"', ["duration_s = 'long'", "must be int or float"]),
     ('[sampler]', '[set]\n"toy.mu" = 99.0\n[sampler]', ["[set]", "toy.mu = 99.0", "[-10, 10]"]),
     ('out = "{out}"', 'out = "{out}.d"', ["must be a directory ending in .zarr"]),
+    ('[sampler]', '[inputs]\nradius_um = [1.0, 2.0, 3.0]\n[sampler]', ["[inputs]", "radius_um = [1.0, 2.0, 3.0]",
+                                                                      "n_units = 2"]),
 ]
 SALTELLI = GOOD.replace('method = "lhs"', 'method = "saltelli"')
 BAD_SALTELLI = [

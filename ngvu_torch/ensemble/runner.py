@@ -49,6 +49,7 @@ def run_chunk(spec, model, params, index: int) -> tuple[np.ndarray, dict[str, fl
         seed=spec.seed, dt_ms=spec.dt_ms,
         per_member={p.name: torch.as_tensor(member_sample[:, j], **kw) for j, p in enumerate(spec.member_params())},
         per_unit={p.name: torch.as_tensor(unit_sample[..., j], **kw) for j, p in enumerate(spec.unit_params())},
+        inputs={k: torch.tensor(v, **kw).expand(_size(sl), -1) for k, v in spec.inputs.items()},
         device=spec.device, dtype=spec.torch_dtype)
     lap()
     result = model.run(params, request)

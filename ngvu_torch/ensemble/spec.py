@@ -16,6 +16,8 @@ A spec file (``ensembles/*.toml``) has top-level keys and five optional tables::
 
     [set]                        # fixed overrides, dotted name = value
     "astrocyte.v_beta" = 0.3
+    [inputs]                     # model inputs: one value, or one per unit (e.g. initial radius)
+    radius_um = [4.5, 3.5]
     [record]                     # stored trajectories [member, unit, time]
     variables = ["ca_astro"]
     dt_ms = 10.0
@@ -56,7 +58,7 @@ from .store import record_times
 from .sampling import SAMPLERS, Distribution, parse_distribution
 
 _TOP = {"model", "preset", "duration_s", "dt_ms", "n_units", "members", "seed", "chunk_size", "device",
-        "dtype", "out", "set", "record", "sampler", "params", "qoi"}
+        "dtype", "out", "set", "inputs", "record", "sampler", "params", "qoi"}
 _RECORD = {"variables", "dt_ms"}
 _SAMPLER = {"method", "scramble", "second_order", "base_samples"}
 DTYPES = {"float64": torch.float64, "float32": torch.float32}
@@ -90,6 +92,7 @@ class EnsembleSpec:
     dtype: str
     out: str
     fixed: dict[str, float]
+    inputs: dict[str, tuple[float, ...]]  # name -> one value per unit
     record: tuple[str, ...]
     record_dt_ms: float
     sampler: str
@@ -129,6 +132,7 @@ class EnsembleSpec:
             "model": self.model, "preset": self.preset, "duration_s": self.duration_s, "dt_ms": self.dt_ms,
             "n_units": self.n_units, "members": self.members, "seed": self.seed, "device": self.device,
             "dtype": self.dtype, "chunk_size": self.chunk_size, "out": self.out, "set": dict(self.fixed),
+            "inputs": {k: list(v) for k, v in self.inputs.items()},
             "record": {"variables": list(self.record), "dt_ms": self.record_dt_ms},
             "sampler": {"method": self.sampler, "scramble": self.scramble, "second_order": self.second_order},
             "params": {p.name: {**p.dist.as_dict(), "per": p.per, "unit": p.unit} for p in self.params},
@@ -230,6 +234,8 @@ def load_spec(path, *, members: int | None = None, chunk_size: int | None = None
         raise ConfigError(f"{w}: dtype = {dtype!r}; allowed: {', '.join(DTYPES)}")
     device = _check_device(device if device is not None else _get(doc, "device", str, w, "cpu"), w)
 
+    inputs = _inputs(_get(doc, "inputs", dict, w, {}), model, n_units, f"{w}: [inputs]")
+
     rec = _get(doc, "record", dict, w, {})
     _check_keys(rec, _RECORD, f"{w}: [record]")
     record = _get(rec, "variables", list, f"{w}: [record]", [])
@@ -312,10 +318,28 @@ def load_spec(path, *, members: int | None = None, chunk_size: int | None = None
     return EnsembleSpec(
         path=w, model=model_name, preset=preset, duration_s=duration, dt_ms=dt_ms, n_units=n_units,
         members=members, seed=seed, chunk_size=chunk_size, device=device, dtype=dtype, out=out,
-        fixed={k: float(v) for k, v in fixed.items()}, record=tuple(record), record_dt_ms=record_dt,
+        fixed={k: float(v) for k, v in fixed.items()}, inputs=inputs, record=tuple(record), record_dt_ms=record_dt,
         sampler=method, scramble=scramble, second_order=second_order, params=tuple(pspecs), qois=tuple(qois),
         resolved_params={k: v["value"] for k, v in params.resolved().items()},
     )
+
+
+def _inputs(table: dict, model, n_units: int, where: str) -> dict[str, tuple[float, ...]]:
+    """Model inputs: a number (all units) or a list of ``n_units`` numbers, names checked if the model
+    declares ``inputs``."""
+    allowed = getattr(model, "inputs", None)
+    out = {}
+    for name, v in table.items():
+        if allowed is not None and name not in allowed:
+            raise ConfigError(f"{where}: unknown input {name!r} of model {model.name}; allowed: "
+                              f"{', '.join(allowed) or 'none'}")
+        values = v if isinstance(v, list) else [v] * n_units
+        ok = len(values) == n_units and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                            and math.isfinite(x) for x in values)
+        if not ok:
+            raise ConfigError(f"{where}: {name} = {v!r} must be a number or a list of n_units = {n_units} numbers")
+        out[name] = tuple(float(x) for x in values)
+    return out
 
 
 def _members(method: str, members, base, d: int, second_order: bool, where: str) -> int:
