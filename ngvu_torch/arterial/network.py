@@ -98,7 +98,7 @@ def load_network(path: str | Path | None = None, windkessel: str = "calibrated")
         header = reader.fieldnames or []
         missing = [c for c in (*_COLUMNS, rt_col, ct_col) if c not in header]
         if missing:
-            sets = sorted(c[3:-9] for c in header if c.startswith("RT_") and c.endswith("_Pa_s_m3"))
+            sets = sorted(c[3:-8] for c in header if c.startswith("RT_") and c.endswith("_Pa_s_m3"))
             raise ConfigError(f"network file {name}: missing column(s) {', '.join(missing)} "
                               f"(Windkessel sets in the file: {', '.join(sets) or 'none'})")
         rows = list(reader)

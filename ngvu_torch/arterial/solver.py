@@ -109,9 +109,9 @@ class ArterialModel:
         self._step = torch.compile(self._step_tensors, dynamic=False) if compile else self._step_tensors
 
     # ---- states -------------------------------------------------------------------------------
-    def initial_state(self, kind: str = "steady") -> State:
-        """``steady``: the linear steady solution at the mean inflow (steady.py); ``rest``: A = A0,
-        Q = 0, p_c = 0 (the reference code's start)."""
+    def initial_state(self, kind: str = "steady", q_in: torch.Tensor | None = None) -> State:
+        """``steady``: the linear steady solution (steady.py) at inflow ``q_in`` [B] (default the
+        mean inflow); ``rest``: A = A0, Q = 0, p_c = 0 (the reference code's start)."""
         mv, g, net = self.mv, self.grid, self.net
         b = self.members
         if kind == "rest":
@@ -122,8 +122,8 @@ class ArterialModel:
             return State(u, star, zeros, torch.zeros_like(mv.rt))
         if kind != "steady":
             raise ConfigError(f"init = {kind!r}; allowed: steady, rest")
-        q_mean = self.inflow.mean * mv.inflow_scale
-        p_node, q_v = linear_steady_state(net, mv, q_mean, self.p_venous)
+        q_in = self.inflow.mean * mv.inflow_scale if q_in is None else q_in
+        p_node, q_v = linear_steady_state(net, mv, q_in, self.p_venous)
         p_in, p_out = p_node[:, net.inlet_node], p_node[:, net.outlet_node]
         # cell centres x/L in (0, 1), per slot (ghost values are overwritten before use)
         idx = torch.arange(g.n_slots) - torch.repeat_interleave(g.ghost_first, g.n_cells + 2)
