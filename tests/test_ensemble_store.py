@@ -192,3 +192,53 @@ def test_summarize_cli_prints_statistics_and_plots(toy, capsys):
     for png in ("s.x.png", "s.qoi.png"):
         assert (toy / png).stat().st_size > 10_000
     assert main(["summarize", str(toy / "missing.zarr")]) == 2
+
+
+SOBOL = """
+model = "toy"
+duration_s = 1.0
+dt_ms = 10.0
+n_units = 1
+seed = 5
+chunk_size = 100
+[set]
+"toy.sigma" = 0.0
+[record]
+variables = []
+dt_ms = 10.0
+[sampler]
+method = "saltelli"
+base_samples = 64
+[params."toy.mu"]
+dist = "uniform"
+low = 1.0
+high = 3.0
+[params."toy.k"]
+dist = "uniform"
+low = 20.0
+high = 40.0
+[qoi.x_end]
+kind = "final"
+variable = "x"
+per = "member"
+"""
+
+
+def test_saltelli_store_gives_sobol_indices(toy, capsys):
+    """Deterministic toy: x(T) = mu (1 - (1 - k dt)^n) with (1 - k dt)^n < 1e-9, so x(T) ~ mu alone."""
+    from ngvu_torch.uq.sensitivity import sobol_indices
+
+    (toy / "sobol.toml").write_text(SOBOL)
+    spec = load_spec(toy / "sobol.toml", out=str(toy / "sobol.zarr"))
+    assert spec.members == 64 * (2 * 2 + 2)
+    run_ensemble(spec, progress=False)
+    ds = xr.open_zarr(spec.out)
+    mu, k = ds.sample.values.T
+    np.testing.assert_allclose(ds.x_end.values, mu * (1 - (1 - k * 0.01) ** 100), rtol=1e-12)  # row order kept
+    s = sobol_indices(ds, "x_end")
+    assert s["S1"][0] > 0.99 and s["ST"][0] > 0.99
+    assert abs(s["S1"][1]) < 0.01 and s["ST"][1] < 1e-6 and s["S2"].shape == (2, 2)
+    assert main(["summarize", spec.out]) == 0
+    assert "Sobol' indices" in capsys.readouterr().out
+    with pytest.raises(ConfigError, match="saltelli"):
+        sobol_indices(xr.open_zarr(_run(toy, "mc")[0].out), "mean_x")

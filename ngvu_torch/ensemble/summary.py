@@ -2,7 +2,8 @@
 
 For every recorded variable x [member, unit, time]: the ensemble mean, standard deviation
 (population) and the 5/50/95 % quantiles across members, per unit and time; the printed table gives
-them at the last time (pooled over units). For every QoI: mean, std and quantiles, and a histogram.
+them at the last time (pooled over units). For every QoI: mean, std and quantiles, and a histogram; for a Saltelli store, the first-order and
+total Sobol' indices of every per-member QoI (:mod:`ngvu_torch.uq.sensitivity`).
 Failed members (status != 0) are excluded and counted. PNGs go next to the store:
 ``<store>.<variable>.png`` (mean line, +-std band, 5-95 % band, one panel per unit up to 4) and
 ``<store>.qoi.png`` (one histogram per QoI).
@@ -62,8 +63,28 @@ def summarize(path, plot: bool = False) -> tuple[str, list[Path]]:
     for label, x, dims in rows:
         s = {k: float(a) for k, a in _stats(x.load(), dims).items()}
         lines.append(f"{label:24s} {x.attrs.get('units', ''):>8s} " + " ".join(f"{s[k]:11.5g}" for k in s))
+    lines += _sobol_lines(ds, qois)
     files = _plot(Path(path), good, recorded, qois) if plot and good is not None else []
     return "\n".join(lines), files
+
+
+def _sobol_lines(ds: xr.Dataset, qois) -> list[str]:
+    """First-order and total Sobol' indices of every per-member QoI of a Saltelli store."""
+    if '"saltelli"' not in ds.attrs.get("salib_problem", ""):
+        return []
+    from ..uq.sensitivity import sobol_indices
+
+    names = [str(n) for n in ds["param"].values]
+    lines = ["Sobol' indices (S1 / ST, +- 95 % bootstrap half-width)", f"{'':24s} " + " ".join(f"{n:>24s}" for n in names)]
+    for q in (q for q in qois if ds[q].dims == ("member",)):
+        try:
+            s = sobol_indices(ds, q)
+        except ConfigError as e:
+            lines.append(f"{q:24s} {e}")
+            continue
+        cells = [f"{s['S1'][i]:6.3f}+-{s['S1_conf'][i]:.3f} / {s['ST'][i]:6.3f}" for i in range(len(names))]
+        lines.append(f"{q:24s} " + " ".join(f"{c:>24s}" for c in cells))
+    return lines
 
 
 def _plot(path: Path, ds: xr.Dataset, recorded, qois) -> list[Path]:

@@ -1,0 +1,1 @@
+"""Uncertainty quantification on ensemble stores (Sobol' sensitivity, surrogates)."""
