@@ -1,0 +1,121 @@
+"""Ensemble engine overhead: members per second and the share of wall time outside the model step.
+
+For each chunk size C (default 16 .. 4096) one ensemble of 2 C members (two chunks) runs through
+``run_ensemble`` at the default record interval (10 ms) with four QoIs; the runner's phase timers
+split each chunk into reading its design rows, the model run, QoIs + masking + device->host copy,
+and the store write. ``outside`` = 1 - model time / wall time covers sampling, store creation,
+QoIs, writes and bookkeeping (target < 10 %). Prints a table, writes
+``benchmarks/results/ensemble_overhead.json``.
+
+    OMP_NUM_THREADS=1 python benchmarks/ensemble_overhead.py [--model unit] [--duration 0.02]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from ngvu_torch import __version__
+from ngvu_torch.ensemble.runner import run_ensemble
+from ngvu_torch.ensemble.spec import load_spec
+
+SPECS = {
+    "unit": """model = "unit"
+duration_s = {duration}
+n_units = 1
+members = 1
+seed = 1
+[inputs]
+radius_um = 4.5
+[record]
+variables = ["radius", "ca_astro"]
+[params."astrocyte.v_beta"]
+dist = "uniform"
+low = 0.4
+high = 0.6
+[qoi.mean_radius]
+kind = "mean"
+variable = "radius"
+[qoi.peak_radius]
+kind = "max"
+variable = "radius"
+[qoi.time_to_peak]
+kind = "time_of_max"
+variable = "radius"
+[qoi.mean_ca_astro]
+kind = "mean"
+variable = "ca_astro"
+""",
+    "synapse": """model = "synapse"
+duration_s = {duration}
+n_units = 1
+members = 1
+seed = 1
+[record]
+variables = ["v_pre_glu", "ca_astro"]
+[params."astrocyte.v_beta"]
+dist = "uniform"
+low = 0.4
+high = 0.6
+[qoi.peak_v]
+kind = "max"
+variable = "v_pre_glu"
+[qoi.time_to_spike]
+kind = "time_of_max"
+variable = "v_pre_glu"
+[qoi.mean_ca_astro]
+kind = "mean"
+variable = "ca_astro"
+[qoi.glu_release_rate]
+kind = "event_rate"
+variable = "release_events_glu"
+""",
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", choices=tuple(SPECS), default="unit")
+    ap.add_argument("--duration", type=float, default=None, help="simulated s (default: unit 1.0, synapse 0.02)")
+    ap.add_argument("--chunk-sizes", default="16,64,256,1024,4096")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--dtype", default="float32")
+    args = ap.parse_args()
+    duration = args.duration or {"unit": 1.0, "synapse": 0.02}[args.model]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        spec_path = Path(tmp) / "bench.toml"
+        spec_path.write_text(SPECS[args.model].format(duration=duration))
+        print(f"{'chunk':>6s} {'members':>8s} {'wall s':>9s} {'members/s':>10s} {'model %':>8s} "
+              f"{'read %':>7s} {'qoi %':>6s} {'write %':>8s} {'outside %':>9s}")
+        for c in (int(x) for x in args.chunk_sizes.split(",")):
+            spec = load_spec(spec_path, members=2 * c, chunk_size=c, out=str(Path(tmp) / f"c{c}.zarr"),
+                             device=args.device, dtype=args.dtype)
+            t0 = time.perf_counter()
+            s = run_ensemble(spec, progress=False)
+            wall = time.perf_counter() - t0
+            share = {k: 100 * v / wall for k, v in s.phases.items()}
+            row = {"chunk_size": c, "members": spec.members, "wall_s": wall, "members_per_s": spec.members / wall,
+                   "share_percent": share, "outside_model_percent": 100 - share["model"],
+                   "status": s.status_counts}
+            rows.append(row)
+            print(f"{c:6d} {spec.members:8d} {wall:9.2f} {row['members_per_s']:10.2f} {share['model']:8.1f} "
+                  f"{share['read']:7.2f} {share['qoi']:6.2f} {share['write']:8.2f} {row['outside_model_percent']:9.2f}")
+    out = Path(__file__).parent / "results" / "ensemble_overhead.json"
+    out.parent.mkdir(exist_ok=True)
+    out.write_text(json.dumps({
+        "benchmark": "ensemble_overhead", "model": args.model, "duration_s": duration, "record_dt_ms": 10.0,
+        "device": args.device, "dtype": args.dtype, "torch": torch.__version__, "ngvu_torch": __version__,
+        "threads": torch.get_num_threads(), "cpu": platform.processor() or platform.machine(), "rows": rows,
+    }, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
