@@ -1,5 +1,7 @@
 """Ensemble spec validation: each kind of bad spec gives its own clear error, and nothing is written."""
 
+from pathlib import Path
+
 import pytest
 
 from ngvu_torch.cli import main
@@ -125,3 +127,18 @@ def test_cli_bad_spec_exits_2_one_line_nothing_written(toy, capsys):
     assert not (toy / "o.zarr").exists()
     assert main(["ensemble", str(_spec(toy, GOOD)), "--workers", "0"]) == 2
     assert not (toy / "o.zarr").exists()
+
+
+SHIPPED = sorted((Path(__file__).resolve().parents[1] / "ensembles").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)
+def test_shipped_specs_validate(path, tmp_path):
+    if 'model = "unit"' in path.read_text():
+        pytest.importorskip("ngvu_torch.cell.unit", reason="the unit model has not landed")
+    s = load_spec(path, out=str(tmp_path / "o.zarr"))
+    assert s.members >= 8 and s.qois
+    if path.name == "sobol_unit.toml":
+        assert (s.sampler, len(s.params), s.members) == ("saltelli", 6, 64 * (2 * 6 + 2))
+    if path.name == "paper_noise.toml":
+        assert (s.params, s.preset, s.duration_s) == ((), "paper", 60.0)
