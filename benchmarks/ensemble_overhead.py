@@ -25,63 +25,32 @@ from ngvu_torch import __version__
 from ngvu_torch.ensemble.runner import run_ensemble
 from ngvu_torch.ensemble.spec import load_spec
 
-SPECS = {
-    "unit": """model = "unit"
-duration_s = {duration}
-n_units = 1
-members = 1
-seed = 1
-[inputs]
-radius_um = 4.5
-[record]
-variables = ["radius", "ca_astro"]
-[params."astrocyte.v_beta"]
-dist = "uniform"
-low = 0.4
-high = 0.6
-[qoi.mean_radius]
-kind = "mean"
-variable = "radius"
-[qoi.peak_radius]
-kind = "max"
-variable = "radius"
-[qoi.time_to_peak]
-kind = "time_of_max"
-variable = "radius"
-[qoi.mean_ca_astro]
-kind = "mean"
-variable = "ca_astro"
-""",
-    "synapse": """model = "synapse"
-duration_s = {duration}
-n_units = 1
-members = 1
-seed = 1
-[record]
-variables = ["v_pre_glu", "ca_astro"]
-[params."astrocyte.v_beta"]
-dist = "uniform"
-low = 0.4
-high = 0.6
-[qoi.peak_v]
-kind = "max"
-variable = "v_pre_glu"
-[qoi.time_to_spike]
-kind = "time_of_max"
-variable = "v_pre_glu"
-[qoi.mean_ca_astro]
-kind = "mean"
-variable = "ca_astro"
-[qoi.glu_release_rate]
-kind = "event_rate"
-variable = "release_events_glu"
-""",
+# per model: inputs, recorded variables, QoIs (name -> (kind, variable))
+MODELS = {
+    "unit": ({"radius_um": 4.5}, ["radius", "ca_astro"],
+             {"mean_radius": ("mean", "radius"), "peak_radius": ("max", "radius"),
+              "time_to_peak": ("time_of_max", "radius"), "mean_ca_astro": ("mean", "ca_astro")}),
+    "synapse": ({}, ["v_pre_glu", "ca_astro"],
+                {"peak_v": ("max", "v_pre_glu"), "time_to_spike": ("time_of_max", "v_pre_glu"),
+                 "mean_ca_astro": ("mean", "ca_astro"), "glu_release_rate": ("event_rate", "release_events_glu")}),
 }
+
+
+def spec_text(model: str, duration: float) -> str:
+    """Spec of the benchmark: default record interval, one uniform parameter, four QoIs."""
+    inputs, record, qois = MODELS[model]
+    lines = [f'model = "{model}"', f"duration_s = {duration}", "members = 1", "seed = 1", "[inputs]"]
+    lines += [f"{k} = {v}" for k, v in inputs.items()]
+    lines += ["[record]", f"variables = {json.dumps(record)}",
+              '[params."astrocyte.v_beta"]', 'dist = "uniform"', "low = 0.4", "high = 0.6"]
+    for name, (kind, var) in qois.items():
+        lines += [f"[qoi.{name}]", f'kind = "{kind}"', f'variable = "{var}"']
+    return "\n".join(lines) + "\n"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", choices=tuple(SPECS), default="unit")
+    ap.add_argument("--model", choices=tuple(MODELS), default="unit")
     ap.add_argument("--duration", type=float, default=None, help="simulated s (default: unit 1.0, synapse 0.02)")
     ap.add_argument("--chunk-sizes", default="16,64,256,1024,4096")
     ap.add_argument("--device", default="cpu")
@@ -91,7 +60,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         spec_path = Path(tmp) / "bench.toml"
-        spec_path.write_text(SPECS[args.model].format(duration=duration))
+        spec_path.write_text(spec_text(args.model, duration))
         print(f"{'chunk':>6s} {'members':>8s} {'wall s':>9s} {'members/s':>10s} {'model %':>8s} "
               f"{'read %':>7s} {'qoi %':>6s} {'write %':>8s} {'outside %':>9s}")
         for c in (int(x) for x in args.chunk_sizes.split(",")):

@@ -13,50 +13,13 @@ from ngvu_torch.integrate import status as st
 from ngvu_torch.models import RunResult
 from ngvu_torch.params import loader
 
-TOY_TOML = """
-[meta]
-submodel = "toy"
-units = "uM, s"
-description = "test model"
-
-[k]
-value = 2.0
-unit = "1/s"
-range = [0.0, 100.0]
-source = "test"
-
-[mu]
-value = 1.0
-unit = "uM"
-range = [-10.0, 10.0]
-source = "test"
-
-[sigma]
-value = 0.3
-unit = "uM/s^0.5"
-range = [0.0, 10.0]
-source = "test"
-
-[x0]
-value = 0.0
-unit = "uM"
-range = [-10.0, 10.0]
-source = "test"
-
-[growth]
-value = 0.0
-unit = "1/(uM s)"
-range = [0.0, 1e308]
-source = "test"
-
-[x_max]
-value = 50.0
-unit = "uM"
-range = [0.0, 1e308]
-source = "test"
-"""
-
-NAMES = ("toy.k", "toy.mu", "toy.sigma", "toy.x0", "toy.growth", "toy.x_max")
+PARAMS = [  # name, value, unit, allowed range
+    ("k", 2.0, "1/s", [0.0, 100.0]), ("mu", 1.0, "uM", [-10.0, 10.0]), ("sigma", 0.3, "uM/s^0.5", [0.0, 10.0]),
+    ("x0", 0.0, "uM", [-10.0, 10.0]), ("growth", 0.0, "1/(uM s)", [0.0, 1e308]), ("x_max", 50.0, "uM", [0.0, 1e308]),
+]
+TOY_TOML = '[meta]\nsubmodel = "toy"\nunits = "uM, s"\ndescription = "test model"\n' + "".join(
+    f'[{n}]\nvalue = {v}\nunit = "{u}"\nrange = {r}\nsource = "test"\n' for n, v, u, r in PARAMS)
+NAMES = tuple(f"toy.{p[0]}" for p in PARAMS)
 
 
 class ToyModel:
