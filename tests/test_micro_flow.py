@@ -175,3 +175,24 @@ def test_averaging_coupling_converges_on_manufactured_straight_vessel():
     assert all(e1 > e2 for e1, e2 in zip(errs, errs[1:]))
     assert order > 1.0, (errs, order)
     assert leak_err[-1] < 0.02 and leak_err[-1] < leak_err[0] / 10
+
+
+def test_brain99_flow_matches_the_notes_network_check(net, solved):
+    """Notes microcirculation_3d1d.md sec. 3.2 ('paper-like variant', Poiseuille + Pries, q = 0.46):
+    main-bed dp_max 43.7 mmHg, max flow 4.9 nl/min, median velocity 0.38 mm/s, isolated vessel
+    dp 3.2 mmHg at 3.45 nl/min, outlet flows 0.88 (R 3.5), 0.65 (3.0), 0.45 (2.5), 0.29 (2.0) nl/min."""
+    flow, s = solved
+    nl_min = 1e12 * 60
+    comp = flow.bc.components
+    p = s.p_vessel[0].numpy() / MMHG_TO_PA
+    main, iso = (0, 1) if (comp == 0).sum() > (comp == 1).sum() else (1, 0)
+    assert np.ptp(p[comp == main]) == pytest.approx(43.7, abs=0.1)  # we get 43.63 (leakage-free: same)
+    assert np.ptp(p[comp == iso]) == pytest.approx(3.2, abs=0.05)
+    q = s.flow[0].abs().numpy() * nl_min
+    assert q.max() == pytest.approx(4.9, abs=0.05)
+    assert np.median(s.velocity[0].abs().numpy()) * 1e3 == pytest.approx(0.38, abs=0.005)
+    out = -s.boundary_flux[0, flow.bc.outlets].numpy() * nl_min
+    r_out = net.radii_um[flow.bc.outlet_segment]
+    for r, ref in ((3.5, 0.88), (3.0, 0.65), (2.5, 0.45), (2.0, 0.29)):
+        assert out[(r_out == r) & (comp[flow.bc.outlets] == main)] == pytest.approx(ref, abs=0.005)
+    assert out[comp[flow.bc.outlets] == iso] == pytest.approx(3.45, abs=0.005)

@@ -20,11 +20,21 @@ def setup(shared_dir):
     return flow, ps, radii, flow.solve(radii)
 
 
-@pytest.mark.parametrize("hill", [False, True])
-def test_steady_budget_and_bounds(setup, hill):
+@pytest.fixture(scope="module")
+def steady(setup):
+    """Steady states without and with haemoglobin: {hill: (transport, state)}."""
     flow, ps, radii, sol = setup
-    ox = OxygenTransport(flow, OxygenParams.from_params(ps, hill=hill))
-    st = ox.steady(sol, radii)
+    out = {}
+    for hill in (False, True):
+        ox = OxygenTransport(flow, OxygenParams.from_params(ps, hill=hill))
+        out[hill] = ox, ox.steady(sol, radii)
+    return out
+
+
+@pytest.mark.parametrize("hill", [False, True])
+def test_steady_budget_and_bounds(setup, steady, hill):
+    flow, ps, radii, sol = setup
+    ox, st = steady[hill]
     b = ox.balance(st, sol, radii)
     imbalance = (b["delivered"] - b["consumed"] - b["outflow"]) / b["delivered"]
     assert float(imbalance.abs().max()) < 1e-10
@@ -37,17 +47,14 @@ def test_steady_budget_and_bounds(setup, hill):
     assert float(st.po2_tissue[1].mean()) > float(st.po2_tissue[0].mean())
 
 
-def test_haemoglobin_raises_tissue_oxygen(setup):
-    flow, ps, radii, sol = setup
-    plain = OxygenTransport(flow, OxygenParams.from_params(ps)).steady(sol, radii)
-    hill = OxygenTransport(flow, OxygenParams.from_params(ps, hill=True)).steady(sol, radii)
+def test_haemoglobin_raises_tissue_oxygen(steady):
+    plain, hill = steady[False][1], steady[True][1]
     assert float(hill.po2_tissue.mean()) > 5 * float(plain.po2_tissue.mean())
 
 
-def test_transient_tends_to_steady(setup):
+def test_transient_tends_to_steady(setup, steady):
     flow, ps, radii, sol = setup
-    ox = OxygenTransport(flow, OxygenParams.from_params(ps))
-    st = ox.steady(sol, radii)
+    ox, st = steady[False]
     steady = torch.cat([st.po2_vessel, st.po2_tissue], dim=1)
     times, states = ox.transient(sol, radii, duration=12.0, dt=0.5, record_every=4)
     err = [float(((s - steady).abs().max(dim=1).values / steady.abs().max(dim=1).values).max()) for s in states]

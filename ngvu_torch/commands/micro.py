@@ -83,7 +83,7 @@ def run(args) -> int:
     ds = _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times)
     config = {"network": args.network or f"synthetic:{args.synthetic or 0}", "grid": args.grid,
               "oxygen": args.oxygen, "hill": args.hill, "radii_scale": args.radii_scale, "members": args.members,
-              "duration": args.duration, "dt": args.dt, "params": ps.resolved(),
+              "duration": args.duration, "dt": args.dt, "params": ps.resolved(), "network_stats": net.stats(),
               "flow_krylov_iterations": sol.iterations, "flow_relative_residual": sol.relative_residual}
     write_dataset(ds, out, config)
     if args.plot:

@@ -89,13 +89,13 @@ class OxygenTransport:
                 np.arange(n1), n1 + w.col, w.row, n1 + np.arange(n3), n1 + tc]
         self.pattern = Pattern(np.concatenate(rows), np.concatenate(cols), self.n)
         e4 = 4 * net.n_segments
-        inv = self.pattern.inverse
+        inv = self.pattern.inverse.to(flow.device)
         self._inv_adv, self._inv_diff = inv[:e4], inv[e4:2 * e4]
         self._inv_vdiag, self._inv_tdiag = inv[2 * e4:2 * e4 + n1], inv[2 * e4 + n1:2 * e4 + n1 + n3]
-        self._adv_cols = torch.as_tensor(np.concatenate([i, i, j, j]))
+        self._adv_cols = torch.as_tensor(np.concatenate([i, i, j, j]), device=flow.device)
         shared_raw = np.concatenate([params.p_wall * flow.coupling.node_area, -pw, -pw,
                                      params.p_wall * flow.coupling.cell_area, tv])
-        full = np.zeros(len(inv))
+        full = np.zeros(inv.numel())
         full[2 * e4 + n1 + n3:] = shared_raw
         self._shared = self.pattern.coalesce(flow._t(full)[None])
         self.tissue_inverse = SeparableInverse(tuple(grid.axis_operator(d) for d in range(3)),
@@ -139,7 +139,7 @@ class OxygenTransport:
         bsz = c.shape[0]
         lin = self._shared.expand(bsz, -1).clone().index_add_(1, self._inv_diff, diff)
         lin_mat = BatchedMatrix(self.pattern, lin)
-        cols = self._adv_cols.to(c.device)
+        cols = self._adv_cols
         adv_mat = BatchedMatrix(self.pattern, c.new_zeros(bsz, self.pattern.nnz).index_add_(1, self._inv_adv, adv))
         res = (lin_mat @ c[..., None])[..., 0]
         res[:, :n1] += (adv_mat @ torch.cat([cont, c3], 1)[..., None])[:, :n1, 0] + outlet * cont - source
@@ -151,8 +151,8 @@ class OxygenTransport:
             vdiag = vdiag + mass1 * dcont
             tdiag = tdiag + mass3
         jac = lin.clone().index_add_(1, self._inv_adv, adv * dcont[:, cols])
-        jac.index_add_(1, self._inv_vdiag.to(c.device), vdiag)
-        jac.index_add_(1, self._inv_tdiag.to(c.device), tdiag.expand(bsz, -1))
+        jac.index_add_(1, self._inv_vdiag, vdiag)
+        jac.index_add_(1, self._inv_tdiag, tdiag.expand(bsz, -1))
         return res, BatchedMatrix(self.pattern, jac), tdiag.expand(bsz, -1)
 
     def _newton(self, c, pieces, mass1=None, mass3=None, old_content1=None, old3=None, rtol=1e-11,
@@ -161,10 +161,12 @@ class OxygenTransport:
         pO2 is kept in [0, inlet value] (maximum principle of the continuous problem)."""
         krylov = 0
         lo, hi = 0.0, self.p.po2_inlet
+        weight = None  # fixed for the whole solve so that the merit function is one function
         for it in range(1, max_newton + 1):
             res, jac, tdiag = self.residual_and_jacobian(c, pieces, mass1, mass3, old_content1, old3)
             pre = BlockJacobi.build(jac, self.n1, self.tissue_inverse, tdiag + self.tissue_exchange)
-            weight = jac.diagonal().abs().rsqrt()
+            if weight is None:
+                weight = jac.diagonal().abs().rsqrt()
             dc, info = bicgstab(jac.__matmul__, pre, -res[..., None], weight, rtol=1e-3 * rtol)
             krylov += info.iterations
             dc = dc[..., 0]
