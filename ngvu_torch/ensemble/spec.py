@@ -12,7 +12,7 @@ A spec file (``ensembles/*.toml``) has top-level keys and five optional tables::
     chunk_size = 4               # members per batch = per store chunk
     device = "cpu"               # cpu, cuda, cuda:N
     dtype = "float64"            # float64 (reference) or float32
-    out = "smoke.zarr"           # output store (relative to the working directory)
+    out = "smoke.zarr"           # output store (relative to the working directory; stored absolute)
 
     [set]                        # fixed overrides, dotted name = value
     "astrocyte.v_beta" = 0.3
@@ -314,7 +314,7 @@ def load_spec(path, *, members: int | None = None, chunk_size: int | None = None
                 raise ConfigError(f"{w}: [qoi.{q.name}] {key} = {list(win)!r} holds no record time "
                                   f"(every {record_dt:g} ms)")
     out = out if out is not None else _get(doc, "out", str, w, f"{path.stem}.zarr")
-    check_out_path(out)
+    out = str(check_out_path(out).resolve())  # absolute: dask workers may run elsewhere
     return EnsembleSpec(
         path=w, model=model_name, preset=preset, duration_s=duration, dt_ms=dt_ms, n_units=n_units,
         members=members, seed=seed, chunk_size=chunk_size, device=device, dtype=dtype, out=out,
