@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import xarray as xr
+import zarr
 
 from ngvu_torch import __version__
 from ngvu_torch.cli import main
@@ -158,6 +159,9 @@ def test_crash_mid_chunk_then_resume_equals_uninterrupted(toy, monkeypatch):
     assert calls == [1, 2] and (summary.chunks_run, summary.chunks_skipped) == (2, 1)
     assert_stores_identical(toy / "ref.zarr", out)
     assert run_ensemble(spec, progress=False).chunks_run == 0  # complete: nothing recomputed
+    zarr.open_group(out, mode="r+").attrs["ngvu_ensemble"] = "initializing"  # killed while creating
+    assert run_ensemble(spec, progress=False).chunks_run == 3
+    assert_stores_identical(toy / "ref.zarr", out)
 
 
 real_run_chunk = runner.run_chunk
