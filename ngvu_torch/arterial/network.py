@@ -247,3 +247,25 @@ def member_vessels(net: Network, arterial: dict, members: int = 1, factors=None,
         friction=(2 * torch.pi * (net.gamma + 2) * mu / rho).to(**kw), mu=mu.to(**kw),
         rt=(net.rt * f.get("rt", one)).to(**kw), ct=(net.ct * f.get("ct", one)).to(**kw),
         inflow_scale=f.get("inflow", torch.ones(members, dtype=torch.float64)).to(**kw), rho=rho)
+
+
+def path_to(net: Network, vessel_number: int) -> list[int]:
+    """1-based vessel numbers from the inflow vessel down to ``vessel_number`` (shortest directed path)."""
+    if not 1 <= vessel_number <= net.n_vessels:
+        raise ConfigError(f"vessel {vessel_number} is not in 1..{net.n_vessels}")
+    inl, outl = net.inlet_node.tolist(), net.outlet_node.tolist()
+    prev = {net.inflow_node: None}
+    todo = [net.inflow_node]
+    while todo:
+        n = todo.pop(0)
+        for v in range(net.n_vessels):
+            if inl[v] == n and outl[v] not in prev:
+                prev[outl[v]] = v
+                todo.append(outl[v])
+    if outl[vessel_number - 1] not in prev:
+        raise ConfigError(f"vessel {vessel_number} cannot be reached from the inflow along the vessel directions")
+    path, node = [], outl[vessel_number - 1]
+    while prev[node] is not None:
+        path.append(prev[node] + 1)
+        node = inl[prev[node]]
+    return path[::-1]
