@@ -10,7 +10,8 @@ default) it times, in float64 on the CPU:
 
 scipy is timed on ``--scipy-members`` members (default 2) and reported per member; the speed-up
 is scipy time per member / torch time per member. Each batch size runs in a fresh process so the
-peak resident memory (ru_maxrss) belongs to it. Prints a table, writes benchmarks/results/micro_solve.json.
+peak resident memory (ru_maxrss) belongs to it; it is read after the torch solves and again after
+scipy's factorisations. Prints a table, writes benchmarks/results/micro_solve.json.
 
     OMP_NUM_THREADS=1 python benchmarks/micro_solve.py [--grid 32] [--batches 1 8 64] [--threads 1]
 """
@@ -49,12 +50,6 @@ def measure(batch: int, grid_n: int, scipy_members: int, network: str | None) ->
     t = time.perf_counter()
     sol = flow.solve(radii)
     t_torch = time.perf_counter() - t
-    k = min(scipy_members, batch)
-    t = time.perf_counter()
-    ref = flow.solve(radii[:k], method="direct")
-    t_scipy = (time.perf_counter() - t) / k
-    err = float(((sol.flow[:k] - ref.flow).abs().max() / ref.flow.abs().max()))
-
     ox = OxygenTransport(flow, OxygenParams.from_params(ps))
     mass1, mass3 = ox.vessel_volume(radii) / 0.1, ox.cell_volume / 0.1
     pieces = ox._pieces(sol, radii)
@@ -62,6 +57,12 @@ def measure(batch: int, grid_n: int, scipy_members: int, network: str | None) ->
     t = time.perf_counter()
     c1, newton, krylov = ox._newton(c, pieces, mass1, mass3, c[:, : ox.n1], c[:, ox.n1:], rtol=1e-10)
     t_ox = time.perf_counter() - t
+    rss_torch = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before any scipy factorisation
+    k = min(scipy_members, batch)
+    t = time.perf_counter()
+    ref = flow.solve(radii[:k], method="direct")
+    t_scipy = (time.perf_counter() - t) / k
+    err = float(((sol.flow[:k] - ref.flow).abs().max() / ref.flow.abs().max()))
     # scipy: the same number of Newton linear solves, sequentially, with the first Jacobian
     _, jac, _ = ox.residual_and_jacobian(c, pieces, mass1, mass3, c[:, : ox.n1], c[:, ox.n1:])
     t = time.perf_counter()
@@ -78,7 +79,8 @@ def measure(batch: int, grid_n: int, scipy_members: int, network: str | None) ->
             "oxygen_step_torch_s": t_ox, "oxygen_step_torch_per_member_s": t_ox / batch,
             "oxygen_newton_iterations": newton, "oxygen_bicgstab_iterations": krylov,
             "oxygen_step_scipy_per_member_s": t_ox_scipy, "oxygen_speedup": t_ox_scipy / (t_ox / batch),
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "peak_rss_torch_mb": rss_torch,
+            "peak_rss_with_scipy_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "torch_threads": torch.get_num_threads()}
 
 
@@ -101,14 +103,14 @@ def main() -> None:
                "--scipy-members", str(args.scipy_members)] + (["--network", args.network] if args.network else [])
         rows.append(json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout))
     head = (f"{'batch':>5} {'p torch/m [s]':>13} {'p scipy/m [s]':>13} {'p x':>7} {'PCG it':>6} "
-            f"{'O2 torch/m [s]':>14} {'O2 scipy/m [s]':>14} {'O2 x':>6} {'RSS [MB]':>8}")
+            f"{'O2 torch/m [s]':>14} {'O2 scipy/m [s]':>14} {'O2 x':>6} {'RSS torch [MB]':>14} {'+scipy [MB]':>11}")
     print(f"grid {args.grid}^3, {rows[0]['unknowns']} unknowns, nnz {rows[0]['nnz']}, {args.threads} thread(s)")
     print(head)
     for r in rows:
         print(f"{r['batch']:>5} {r['pressure_torch_per_member_s']:>13.4f} {r['pressure_scipy_per_member_s']:>13.3f} "
               f"{r['pressure_speedup']:>7.1f} {r['pressure_pcg_iterations']:>6} "
               f"{r['oxygen_step_torch_per_member_s']:>14.4f} {r['oxygen_step_scipy_per_member_s']:>14.3f} "
-              f"{r['oxygen_speedup']:>6.1f} {r['peak_rss_mb']:>8.0f}")
+              f"{r['oxygen_speedup']:>6.1f} {r['peak_rss_torch_mb']:>14.0f} {r['peak_rss_with_scipy_mb']:>11.0f}")
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "micro_solve.json").write_text(json.dumps(rows, indent=2))
 

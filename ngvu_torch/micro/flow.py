@@ -122,7 +122,7 @@ class CoupledFlow:
             r = r[None]
         if r.ndim != 2 or r.shape[1] != self.net.n_segments:
             raise ConfigError(f"radii: expected [members, {self.net.n_segments}] (m), got {tuple(r.shape)}")
-        bad = ~torch.isfinite(r) | (r <= 0.6e-6)
+        bad = ~torch.isfinite(r) | (r <= 0.55e-6)
         if bool(bad.any()):
             m, e = (int(k) for k in torch.nonzero(bad)[0])
             raise ConfigError(f"radii: member {m} segment {e} has radius {float(r[m, e]):g} m; the Pries "
@@ -199,7 +199,7 @@ class CoupledFlow:
         weight = a.diagonal().rsqrt()
 
         def matvec(v):
-            return a @ v + alpha * u * u * v.sum(dim=1, keepdim=True)
+            return (a @ v).add_(v.sum(dim=1, keepdim=True), alpha=float(alpha * u * u))
 
         x, info = cg(matvec, pre, rhs, weight, rtol=rtol, maxiter=maxiter)
         return self._level_conditions(x), info.iterations, float(info.relative_residual.max())

@@ -96,15 +96,22 @@ class SeparableInverse:
         self.lam = scale * (lz[:, None, None] + ly[None, :, None] + lx[None, None, :])  # [z, y, x]
         self.shape = self.lam.shape
 
+    def _transform(self, f: torch.Tensor, qx, qy_t, qz_t) -> torch.Tensor:
+        """Apply qz_t (x) qy_t (x) qx^T-style axis maps to [B, K, z, y, x] with plain matmuls."""
+        b, k, nz, ny, nx = f.shape
+        f = f @ qx
+        f = qy_t @ f
+        return (qz_t @ f.reshape(b, k, nz, ny * nx)).reshape(b, k, nz, ny, nx)
+
     def __call__(self, r: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
         """``r`` [B, n_cells, K], ``delta`` [B] -> [B, n_cells, K]."""
         b, n, k = r.shape
         qx, qy, qz = self.q
-        f = r.reshape(b, *self.shape, k)
-        f = torch.einsum("bzyxk,zi,yj,xl->bijlk", f, qz, qy, qx)
-        f = f / (self.lam[None, ..., None] + delta[:, None, None, None, None])
-        f = torch.einsum("bijlk,zi,yj,xl->bzyxk", f, qz, qy, qx)
-        return f.reshape(b, n, k)
+        f = r.reshape(b, *self.shape, k).permute(0, 4, 1, 2, 3).contiguous()  # [B, K, z, y, x]
+        f = self._transform(f, qx, qy.T, qz.T)  # to the eigenbasis
+        f = f / (self.lam + delta[:, None, None, None, None])
+        f = self._transform(f, qx.T, qy, qz)  # back
+        return f.permute(0, 2, 3, 4, 1).reshape(b, n, k)
 
 
 @dataclass
@@ -155,14 +162,14 @@ def cg(matvec, precond, b: torch.Tensor, weight: torch.Tensor, rtol: float = 1e-
         for _ in range(maxiter):
             total += 1
             ap = matvec(p)
-            alpha = rz / (p * ap).sum(dim=1).where(rz != 0, torch.ones_like(rz))
-            x = x + alpha[:, None] * p
-            r = r - alpha[:, None] * ap
+            alpha = (rz / (p * ap).sum(dim=1).where(rz != 0, torch.ones_like(rz)))[:, None]
+            x.addcmul_(alpha, p)
+            r.addcmul_(alpha, ap, value=-1.0)
             if bool((_wnorm(r, weight) / bn <= rtol).all()):
                 break
             z = precond(r)
             rz_new = (r * z).sum(dim=1)
-            p = z + (rz_new / rz.where(rz != 0, torch.ones_like(rz)))[:, None] * p
+            p = p.mul_((rz_new / rz.where(rz != 0, torch.ones_like(rz)))[:, None]).add_(z)
             rz = rz_new
     return x, KrylovInfo(total, _wnorm(b - matvec(x), weight) / bn)
 
