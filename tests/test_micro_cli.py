@@ -46,6 +46,8 @@ def test_micro_network_transient(tmp_path, shared_dir):
     (["--radii-scale", "-2"], "--radii-scale"),
     (["--network", "/no/such/file.dat"], "not found"),
     (["--oxygen", "transient", "--duration", "0"], "--duration"),
+    (["--set", "micro.l_p=0"], "micro.l_p"),
+    (["--device", "tpu"], "--device"),
 ])
 def test_bad_input_is_rejected_before_writing(tmp_path, capsys, argv, words):
     out = tmp_path / "bad.zarr"

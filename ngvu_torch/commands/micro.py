@@ -42,6 +42,7 @@ def add_arguments(p) -> None:
     p.add_argument("--set", action="append", default=[], metavar="micro.NAME=VALUE", help="parameter override")
     p.add_argument("--out", required=True, help="output store PATH.zarr")
     p.add_argument("--plot", action="store_true", help="PNGs of the central horizontal slice next to the store")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -58,6 +59,8 @@ def _validate(args) -> None:
         raise ConfigError(f"--members {args.members}: need at least 1")
     if not (np.isfinite(args.radii_scale) and args.radii_scale > 0):
         raise ConfigError(f"--radii-scale {args.radii_scale}: must be a positive number")
+    if args.device != "cpu" and not (args.device.startswith("cuda") and torch.cuda.is_available()):
+        raise ConfigError(f"--device {args.device!r}: allowed cpu, or cuda[:N] when a CUDA device is present")
     if args.oxygen == "transient" and not (args.dt > 0 and args.duration >= args.dt and args.record_dt >= args.dt):
         raise ConfigError(f"--duration {args.duration} / --dt {args.dt} / --record-dt {args.record_dt}: "
                           f"need 0 < dt <= record-dt and dt <= duration")
@@ -69,7 +72,7 @@ def run(args) -> int:
     ps = _params(args)
     net = read_network(args.network) if args.network else synthetic_network(args.synthetic or 0)
     grid = Grid3D.around(net.nodes, args.grid)
-    flow = CoupledFlow(net, grid, FlowParams.from_params(ps))
+    flow = CoupledFlow(net, grid, FlowParams.from_params(ps), device=args.device)
     radii = flow.check_radii(torch.as_tensor(net.radii * args.radii_scale)[None].repeat(args.members, 1))
     sol = flow.solve(radii)
     ox = OxygenTransport(flow, OxygenParams.from_params(ps, hill=args.hill))
@@ -83,7 +86,8 @@ def run(args) -> int:
     ds = _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times)
     config = {"network": args.network or f"synthetic:{args.synthetic or 0}", "grid": args.grid,
               "oxygen": args.oxygen, "hill": args.hill, "radii_scale": args.radii_scale, "members": args.members,
-              "duration": args.duration, "dt": args.dt, "params": ps.resolved(), "network_stats": net.stats(),
+              "duration": args.duration, "dt": args.dt, "device": args.device, "params": ps.resolved(),
+              "network_stats": net.stats(),
               "flow_krylov_iterations": sol.iterations, "flow_relative_residual": sol.relative_residual}
     write_dataset(ds, out, config)
     if args.plot:
@@ -102,7 +106,8 @@ def _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times) -> xr.Dataset:
         "pressure_vessel": (("member", "node"), sol.p_vessel * PA_TO_MMHG, "mmHg", "vessel pressure p1"),
         "flow": (("member", "segment"), m3s_to_cm3s(sol.flow), "cm^3/s", "segment flow (from node0 to node1)"),
         "velocity": (("member", "segment"), sol.velocity * 1e3, "mm/s", "mean blood velocity Q / (pi R^2)"),
-        "wall_shear_stress": (("member", "segment"), sol.wall_shear_stress, "Pa", "wall shear stress 4 mu |Q| / (pi R^3)"),
+        "wall_shear_stress": (("member", "segment"), sol.wall_shear_stress, "Pa",
+                              "wall shear stress 4 mu |Q| / (pi R^3)"),
         "transmural_pressure": (("member", "segment"), sol.transmural * PA_TO_MMHG, "mmHg",
                                 "segment mean p1 minus surface-averaged tissue pressure"),
         "radius": (("member", "segment"), radii * M_TO_UM, "um", "segment radius"),
@@ -113,7 +118,8 @@ def _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times) -> xr.Dataset:
         "darcy_velocity": (("member", "axis") + zyx, flow.darcy_velocity(sol.p_tissue) * 1e3, "mm/s",
                            "tissue Darcy velocity -K3 grad p3 (axis 0, 1, 2 = x, y, z)"),
         "po2_vessel": (("member",) + tdims + ("node",), po2_v * PA_TO_MMHG, "mmHg", "vessel pO2"),
-        "po2_tissue": (("member",) + tdims + zyx, po2_t.reshape(b, *tshape, *grid.zyx) * PA_TO_MMHG, "mmHg", "tissue pO2"),
+        "po2_tissue": (("member",) + tdims + zyx, po2_t.reshape(b, *tshape, *grid.zyx) * PA_TO_MMHG, "mmHg",
+                       "tissue pO2"),
         "status": (("member",), torch.where(finite, status.OK, status.NONFINITE).to(torch.int8), "1",
                    "member status (0 ok)"),
     }

@@ -100,9 +100,10 @@ class CoupledFlow:
         cols = [np.concatenate([i, j, j, i]), np.arange(n1), n1 + w.col, w.row, n1 + np.arange(n3), n1 + tc]
         self.pattern = Pattern(np.concatenate(rows), np.concatenate(cols), self.n)
         self._n_net = 4 * net.n_segments
-        self.tissue_coupling = params.l_p * self.coupling.cell_area  # [n3] m^3/(Pa s)
+        tissue_coupling = params.l_p * self.coupling.cell_area  # [n3] m^3/(Pa s)
+        self.tissue_coupling = self._t(tissue_coupling)
         shared = np.concatenate([np.zeros(self._n_net), params.l_p * self.coupling.node_area, -lw, -lw,
-                                 self.tissue_coupling, tv])
+                                 tissue_coupling, tv])
         self._shared = self.pattern.coalesce(self._t(shared)[None])
         self._net_inverse = self.pattern.inverse[: self._n_net].to(device)
         self.tissue_inverse = SeparableInverse(tuple(grid.axis_operator(d) for d in range(3)),
@@ -193,13 +194,13 @@ class CoupledFlow:
         return x[:, :, 0] + (x[:, :, 1:] * coef[:, None, : n_c - 1]).sum(dim=2) + coef[:, None, -1]
 
     def _solve_krylov(self, a: BatchedMatrix, rhs: torch.Tensor, rtol, maxiter):
-        alpha = self.tissue_coupling.mean()
+        alpha = float(self.tissue_coupling.mean())
         u = 1.0 / np.sqrt(self.n)
-        pre = BlockJacobi.build(a, self.n1, self.tissue_inverse, self._t(self.tissue_coupling)[None].expand(a.batch, -1))
+        pre = BlockJacobi.build(a, self.n1, self.tissue_inverse, self.tissue_coupling[None].expand(a.batch, -1))
         weight = a.diagonal().rsqrt()
 
         def matvec(v):
-            return (a @ v).add_(v.sum(dim=1, keepdim=True), alpha=float(alpha * u * u))
+            return (a @ v).add_(v.sum(dim=1, keepdim=True), alpha=alpha * u * u)
 
         x, info = cg(matvec, pre, rhs, weight, rtol=rtol, maxiter=maxiter)
         return self._level_conditions(x), info.iterations, float(info.relative_residual.max())
