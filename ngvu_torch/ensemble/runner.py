@@ -54,8 +54,13 @@ def run_chunk(spec, model, params, index: int) -> tuple[np.ndarray, dict[str, fl
     lap()
     result = model.run(params, request)
     lap()
+    times = store.time()
+    got = result.time_s.detach().cpu().double().numpy()
+    if got.size != times.size or not np.allclose(got, times, rtol=1e-12, atol=1e-9):
+        raise RuntimeError(f"model {spec.model} recorded {got.size} times, not the store's record grid "
+                           f"({times.size} points every {spec.record_dt_ms:g} ms from {times[0]:g} s)")
+    t = torch.as_tensor(times, **kw)
     status = result.status.to(device=spec.device, dtype=torch.int8)
-    t = result.time_s.to(**kw)
     ok = status == st.OK
     variables = {k: v.to(**kw) for k, v in result.variables.items()}
     outputs = {name: variables[name] for name in spec.record}
@@ -63,10 +68,6 @@ def run_chunk(spec, model, params, index: int) -> tuple[np.ndarray, dict[str, fl
         outputs[q.name] = q.compute(t, variables, spec.record_dt_ms * 1e-3)
     outputs = {k: torch.where(ok.view((-1,) + (1,) * (v.dim() - 1)), v, torch.nan).cpu().numpy()
                for k, v in outputs.items()}
-    times = store.time()
-    if t.numel() != times.size or not np.allclose(t.cpu().numpy(), times, rtol=0, atol=1e-9):
-        raise RuntimeError(f"model {spec.model} recorded {t.numel()} times, not the store's record grid "
-                           f"({times.size} points, 0 to {times[-1]:g} s every {spec.record_dt_ms:g} ms)")
     status = status.cpu().numpy()
     lap()
     store.write_chunk(index, sl, outputs, status)
