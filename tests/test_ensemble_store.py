@@ -45,28 +45,13 @@ std = 0.5
 low = 0.2
 high = 3.0
 per = "unit"
-[qoi.peak_x]
-kind = "max"
-variable = "x"
-[qoi.mean_x]
-kind = "mean"
-variable = "x"
-per = "member"
-window_s = [0.1, 0.3]
-[qoi.t_peak]
-kind = "time_of_max"
-variable = "x"
-[qoi.rise]
-kind = "dilation_percent"
-variable = "x2"
-window_s = [0.2, 0.3]
-baseline_s = [0.05, 0.1]
-[qoi.sd_x]
-kind = "std"
-variable = "x"
-[qoi.crossings]
-kind = "event_rate"
-variable = "up"
+[qoi]  # inline tables work as well as [qoi.<name>] sections
+peak_x = { kind = "max", variable = "x" }
+mean_x = { kind = "mean", variable = "x", per = "member", window_s = [0.1, 0.3] }
+t_peak = { kind = "time_of_max", variable = "x" }
+rise = { kind = "dilation_percent", variable = "x2", window_s = [0.2, 0.3], baseline_s = [0.05, 0.1] }
+sd_x = { kind = "std", variable = "x" }
+crossings = { kind = "event_rate", variable = "up" }
 """
 
 
