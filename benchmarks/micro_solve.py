@@ -51,11 +51,10 @@ def measure(batch: int, grid_n: int, scipy_members: int, network: str | None) ->
     sol = flow.solve(radii)
     t_torch = time.perf_counter() - t
     ox = OxygenTransport(flow, OxygenParams.from_params(ps))
-    mass1, mass3 = ox.vessel_volume(radii) / 0.1, ox.cell_volume / 0.1
-    pieces = ox._pieces(sol, radii)
+    ops = ox.operators(sol, radii)
     c = radii.new_zeros(batch, ox.n)
     t = time.perf_counter()
-    c1, newton, krylov = ox._newton(c, pieces, mass1, mass3, c[:, : ox.n1], c[:, ox.n1:], rtol=1e-10)
+    _, newton, krylov = ox.step(c, ops, radii, 0.1)
     t_ox = time.perf_counter() - t
     rss_torch = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before any scipy factorisation
     k = min(scipy_members, batch)
@@ -64,7 +63,7 @@ def measure(batch: int, grid_n: int, scipy_members: int, network: str | None) ->
     t_scipy = (time.perf_counter() - t) / k
     err = float(((sol.flow[:k] - ref.flow).abs().max() / ref.flow.abs().max()))
     # scipy: the same number of Newton linear solves, sequentially, with the first Jacobian
-    _, jac, _ = ox.residual_and_jacobian(c, pieces, mass1, mass3, c[:, : ox.n1], c[:, ox.n1:])
+    jac, _ = ox.jacobian(c, ops, ox.time_terms(c, radii, 0.1))
     t = time.perf_counter()
     for m in range(k):
         a = jac.scipy(m).tocsc()

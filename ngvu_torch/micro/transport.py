@@ -110,9 +110,9 @@ class OxygenTransport:
         e = torch.as_tensor(self.flow.net.edges, device=radii.device)
         return radii.new_zeros(radii.shape[0], self.n1).index_add_(1, e[:, 0], v).index_add_(1, e[:, 1], v)
 
-    def _pieces(self, sol: FlowSolution, radii: torch.Tensor):
-        """Advection entries [B, 4E] (acting on C(P)), diffusion entries [B, 4E], outlet diag [B, n1],
-        inlet source [B, n1]."""
+    def operators(self, sol: FlowSolution, radii: torch.Tensor) -> "_Operators":
+        """State-independent parts for the flows of ``sol``: linear operator (diffusion, exchange),
+        advection (acting on C(P)), outlet rates |b_i| and inlet sources b_i C(P_in)."""
         if sol.flow.shape[0] != radii.shape[0]:
             raise ConfigError(f"oxygen: flow solution has {sol.flow.shape[0]} members, radii {radii.shape[0]}")
         q = sol.flow
@@ -121,69 +121,80 @@ class OxygenTransport:
         adv = torch.cat([qp, -qp, -qm, qm], dim=1)
         g = self.p.d_vessel * torch.pi * radii**2 / self.lengths
         diff = torch.cat([g, g, -g, -g], dim=1)
+        lin = self._shared.expand(radii.shape[0], -1).clone().index_add_(1, self._inv_diff, diff)
+        adv_values = torch.zeros_like(lin).index_add_(1, self._inv_adv, adv)
         b = sol.boundary_flux
-        outlet = (-b).clamp_min(0)
         c_in, _ = self.p.content(torch.full_like(b, self.p.po2_inlet))
-        return adv, diff, outlet, b.clamp_min(0) * c_in
+        return _Operators(lin, BatchedMatrix(self.pattern, lin), adv, BatchedMatrix(self.pattern, adv_values),
+                          (-b).clamp_min(0), b.clamp_min(0) * c_in)
 
-    def residual_and_jacobian(self, c, pieces, mass1, mass3, old_content1, old3):
-        """Residual [B, n] and Jacobian (BatchedMatrix) of the (time-discrete) O2 equations."""
-        adv, diff, outlet, source = pieces
-        n1 = self.n1
-        c1, c3 = c[:, :n1], c[:, n1:]
-        cont, dcont = self.p.content(c1)
+    def _uptake(self, c3):
+        """Michaelis-Menten uptake V m P/(P + K) per cell and its derivative."""
         k, m, v = self.p.k_o2, self.p.m_o2, self.cell_volume
-        c3p = c3.clamp_min(0)
-        uptake = v * m * c3p / (c3p + k)
-        duptake = v * m * k / (c3p + k) ** 2
-        bsz = c.shape[0]
-        lin = self._shared.expand(bsz, -1).clone().index_add_(1, self._inv_diff, diff)
-        lin_mat = BatchedMatrix(self.pattern, lin)
-        cols = self._adv_cols
-        adv_mat = BatchedMatrix(self.pattern, c.new_zeros(bsz, self.pattern.nnz).index_add_(1, self._inv_adv, adv))
-        res = (lin_mat @ c[..., None])[..., 0]
-        res[:, :n1] += (adv_mat @ torch.cat([cont, c3], 1)[..., None])[:, :n1, 0] + outlet * cont - source
-        res[:, n1:] += uptake
-        vdiag, tdiag = outlet * dcont, duptake
-        if mass1 is not None:
-            res[:, :n1] += mass1 * (cont - old_content1)
-            res[:, n1:] += mass3 * (c3 - old3)
-            vdiag = vdiag + mass1 * dcont
-            tdiag = tdiag + mass3
-        jac = lin.clone().index_add_(1, self._inv_adv, adv * dcont[:, cols])
-        jac.index_add_(1, self._inv_vdiag, vdiag)
-        jac.index_add_(1, self._inv_tdiag, tdiag.expand(bsz, -1))
-        return res, BatchedMatrix(self.pattern, jac), tdiag.expand(bsz, -1)
+        c3 = c3.clamp_min(0)
+        return v * m * c3 / (c3 + k), v * m * k / (c3 + k) ** 2
 
-    def _newton(self, c, pieces, mass1=None, mass3=None, old_content1=None, old3=None, rtol=1e-11,
-                max_newton=60):
+    def residual(self, c, ops: "_Operators", step: "_Step | None" = None) -> torch.Tensor:
+        """Residual [B, n] of the steady (``step`` None) or implicit-Euler O2 equations."""
+        n1 = self.n1
+        cont, _ = self.p.content(c[:, :n1])
+        res = (ops.lin @ c[..., None])[..., 0]
+        res[:, :n1] += ((ops.adv @ torch.cat([cont, c[:, n1:]], 1)[..., None])[:, :n1, 0]
+                        + ops.outlet * cont - ops.source)
+        res[:, n1:] += self._uptake(c[:, n1:])[0]
+        if step is not None:
+            res[:, :n1] += step.mass1 * (cont - step.old_content1)
+            res[:, n1:] += step.mass3 * (c[:, n1:] - step.old3)
+        return res
+
+    def jacobian(self, c, ops: "_Operators", step: "_Step | None" = None):
+        """Jacobian (BatchedMatrix) and the tissue diagonal beyond the grid operator [B, n3]."""
+        _, dcont = self.p.content(c[:, : self.n1])
+        vdiag, tdiag = ops.outlet * dcont, self._uptake(c[:, self.n1:])[1]
+        if step is not None:
+            vdiag, tdiag = vdiag + step.mass1 * dcont, tdiag + step.mass3
+        jac = ops.lin_values.clone().index_add_(1, self._inv_adv, ops.adv_entries * dcont[:, self._adv_cols])
+        jac.index_add_(1, self._inv_vdiag, vdiag).index_add_(1, self._inv_tdiag, tdiag)
+        return BatchedMatrix(self.pattern, jac), tdiag + self.tissue_exchange
+
+    def _newton(self, c, ops, step=None, rtol=1e-11, max_newton=60):
         """Damped Newton: per member the step is halved until the weighted residual decreases;
         pO2 is kept in [0, inlet value] (maximum principle of the continuous problem)."""
         krylov = 0
         lo, hi = 0.0, self.p.po2_inlet
         weight = None  # fixed for the whole solve so that the merit function is one function
+        res = self.residual(c, ops, step)
         for it in range(1, max_newton + 1):
-            res, jac, tdiag = self.residual_and_jacobian(c, pieces, mass1, mass3, old_content1, old3)
-            pre = BlockJacobi.build(jac, self.n1, self.tissue_inverse, tdiag + self.tissue_exchange)
+            jac, tdiag = self.jacobian(c, ops, step)
+            pre = BlockJacobi.build(jac, self.n1, self.tissue_inverse, tdiag)
             if weight is None:
                 weight = jac.diagonal().abs().rsqrt()
             dc, info = bicgstab(jac.__matmul__, pre, -res[..., None], weight, rtol=1e-3 * rtol)
             krylov += info.iterations
             dc = dc[..., 0]
             merit = (res * weight).norm(dim=1)
-            step = torch.ones_like(merit)
+            lam = torch.ones_like(merit)
             for _ in range(12):
-                trial = (c + step[:, None] * dc).clamp(lo, hi)
-                r_new = self.residual_and_jacobian(trial, pieces, mass1, mass3, old_content1, old3)[0]
+                trial = (c + lam[:, None] * dc).clamp(lo, hi)
+                r_new = self.residual(trial, ops, step)
                 worse = (r_new * weight).norm(dim=1) > merit
                 if not bool(worse.any()):
                     break
-                step = torch.where(worse, 0.5 * step, step)
+                lam = torch.where(worse, 0.5 * lam, lam)
             change = (trial - c).abs().amax(dim=1) / trial.abs().amax(dim=1).clamp_min(1e-300)
-            c = trial
+            c, res = trial, r_new
             if float(change.max()) < rtol:
                 return c, it, krylov
         raise RuntimeError(f"oxygen Newton solve did not converge in {max_newton} iterations")
+
+    def time_terms(self, c, radii, dt: float) -> "_Step":
+        """Mass terms of an implicit-Euler step of length ``dt`` from the state ``c`` [B, n]."""
+        old1, _ = self.p.content(c[:, : self.n1])
+        return _Step(self.vessel_volume(radii) / dt, self.cell_volume / dt, old1, c[:, self.n1:])
+
+    def step(self, c, ops, radii, dt: float, rtol: float = 1e-10):
+        """One implicit-Euler step: (new state, Newton iterations, Krylov iterations)."""
+        return self._newton(c, ops, self.time_terms(c, radii, dt), rtol=rtol)
 
     def steady(self, sol: FlowSolution, radii: torch.Tensor, rtol: float = 1e-11) -> OxygenState:
         """Steady pO2 for the flow solution ``sol``.
@@ -193,17 +204,14 @@ class OxygenTransport:
         implicit Euler steps with dt doubling from 0.1 s to 1e6 s, then Newton on the steady problem.
         """
         radii = self.flow.check_radii(radii)
-        pieces = self._pieces(sol, radii)
+        ops = self.operators(sol, radii)
         c = radii.new_zeros(radii.shape[0], self.n)
         its = krylov = 0
         if self.p.hill:
-            vol = self.vessel_volume(radii)
             for dt in 0.1 * 2.0 ** np.arange(24):
-                old1, _ = self.p.content(c[:, : self.n1])
-                c, it, kr = self._newton(c, pieces, vol / dt, self.cell_volume / dt, old1, c[:, self.n1:],
-                                         rtol=1e-6)
+                c, it, kr = self.step(c, ops, radii, float(dt), rtol=1e-6)
                 its, krylov = its + it, krylov + kr
-        c, it, kr = self._newton(c, pieces, rtol=rtol)
+        c, it, kr = self._newton(c, ops, rtol=rtol)
         return OxygenState(c[:, : self.n1], c[:, self.n1:], its + it, krylov + kr)
 
     def transient(self, sol: FlowSolution, radii: torch.Tensor, duration: float, dt: float = 0.1,
@@ -213,16 +221,13 @@ class OxygenTransport:
         if not (dt > 0 and duration >= dt):
             raise ConfigError(f"--duration {duration} / dt {dt}: need dt > 0 and duration >= dt")
         radii = self.flow.check_radii(radii)
-        pieces = self._pieces(sol, radii)
+        ops = self.operators(sol, radii)
         c = (radii.new_zeros(radii.shape[0], self.n) if start is None
              else torch.cat([start.po2_vessel, start.po2_tissue], dim=1))
-        mass1 = self.vessel_volume(radii) / dt
-        mass3 = self.cell_volume / dt
         steps = int(round(duration / dt))
         times, states = [], []
         for k in tqdm(range(1, steps + 1), desc="oxygen", disable=not progress):
-            old1, _ = self.p.content(c[:, : self.n1])
-            c, _, _ = self._newton(c, pieces, mass1, mass3, old1, c[:, self.n1:], rtol=rtol)
+            c, _, _ = self.step(c, ops, radii, dt, rtol=rtol)
             if k % record_every == 0 or k == steps:
                 times.append(k * dt)
                 states.append(c)
@@ -230,8 +235,25 @@ class OxygenTransport:
 
     def balance(self, state: OxygenState, sol: FlowSolution, radii: torch.Tensor) -> dict[str, torch.Tensor]:
         """Steady O2 budget per member (pO2 units x m^3/s): delivered, consumed, outflow."""
-        _, _, outlet, source = self._pieces(sol, self.flow.check_radii(radii))
+        ops = self.operators(sol, self.flow.check_radii(radii))
         cont, _ = self.p.content(state.po2_vessel)
-        c3 = state.po2_tissue.clamp_min(0)
-        consumed = (self.cell_volume * self.p.m_o2 * c3 / (c3 + self.p.k_o2)).sum(dim=1)
-        return {"delivered": source.sum(dim=1), "consumed": consumed, "outflow": (outlet * cont).sum(dim=1)}
+        return {"delivered": ops.source.sum(dim=1), "consumed": self._uptake(state.po2_tissue)[0].sum(dim=1),
+                "outflow": (ops.outlet * cont).sum(dim=1)}
+
+
+@dataclass
+class _Operators:
+    lin_values: torch.Tensor  # [B, nnz] diffusion + exchange + tissue TPFA
+    lin: BatchedMatrix
+    adv_entries: torch.Tensor  # [B, 4E] upwind advection entries (act on C(P))
+    adv: BatchedMatrix
+    outlet: torch.Tensor  # [B, n1] |b_i| at outflow nodes
+    source: torch.Tensor  # [B, n1] b_i C(P_in) at inflow nodes
+
+
+@dataclass
+class _Step:
+    mass1: torch.Tensor  # [B, n1] V_i / dt
+    mass3: float  # V / dt
+    old_content1: torch.Tensor  # [B, n1] C(P^n)
+    old3: torch.Tensor  # [B, n3] P3^n
