@@ -3,7 +3,8 @@
 For batches of 1, 8 and 64 members, float64 and float32, eager and ``torch.compile``, it times
 ``--steps`` MUSCL-Hancock steps (after warm-up) at the production grid (2 cells/cm, at least one per
 vessel) and the production step of a periodic beat (CFL 0.9: the steps per beat of the first
-beat's CFL control), then reports wall seconds per simulated beat and member-beats per second.
+beat's CFL control), then reports wall seconds per simulated beat and member-beats per second,
+and checks that the compiled step gives the eager result (batch 8, 200 steps).
 The baseline is the authors' C++ solver (DG p = 2, SSP-RK3, dt 1.6e-5 s): about 82 s of CPU per
 beat for one network on this machine (shared/reference/seed_macro_outputs/README.md), i.e.
 1/82 member-beats/s. ``--accuracy`` also runs the float32 model to periodicity and prints Q0 and
@@ -63,6 +64,21 @@ def time_steps(batch, dtype, compiled, n_steps, cells_per_cm):
             "speedup_vs_baseline": batch / s_per_beat * BASELINE_S_PER_BEAT}
 
 
+def compiled_vs_eager(batch=8, n_steps=200, dtype=torch.float64) -> float:
+    """Largest relative difference of the state after ``n_steps`` between compiled and eager steps."""
+    arterial = load_params(["arterial"]).values("arterial")
+    out = []
+    for compiled in (False, True):
+        model = ArterialModel(load_network(), arterial, batch, factors={"young_modulus": torch.linspace(0.8, 1.2, batch)},
+                              compile=compiled, dtype=dtype)
+        s = model.initial_state()
+        dt = torch.full((batch, 1), model.period / steps_per_beat(model), dtype=dtype)
+        for j in range(n_steps):
+            s, _ = model.step(s, (j + 0.5) * dt[:, 0], dt)
+        out.append(s.u[:, :, model.grid.real])
+    return float(((out[1] - out[0]).abs() / out[0].abs().clamp_min(1e-3)).max())
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 64])
@@ -83,6 +99,10 @@ def main():
                       f"{r['ms_per_step']:>8.3f} {r['s_per_beat']:>8.2f} {r['member_beats_per_s']:>14.3f} "
                       f"{r['speedup_vs_baseline']:>10.1f}", flush=True)
     out = {"baseline_s_per_beat": BASELINE_S_PER_BEAT, "threads": torch.get_num_threads(), "rows": rows}
+    if not args.no_compile:
+        out["compiled_vs_eager_max_rel_diff"] = compiled_vs_eager()
+        print(f"compiled vs eager (batch 8, float64, 200 steps): max relative difference "
+              f"{out['compiled_vs_eager_max_rel_diff']:.2e}")
     if args.accuracy:
         acc = {}
         for dtype in (torch.float64, torch.float32):
