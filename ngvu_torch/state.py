@@ -58,14 +58,15 @@ class StateSchema:
 
 
 class Rows:
-    """Attribute access to named rows of a ``[n, batch]`` tensor (``rows.ca`` is ``t[idx['ca']]``).
+    """Attribute access to named rows of a ``[n, batch]`` tensor or row list (``rows.ca`` is row ``idx['ca']``).
 
     ``prefix`` selects a block: ``Rows(y, idx, 'glu_').c`` is row ``glu_c``. Under ``torch.compile``
     the lookups are resolved at trace time.
     """
 
-    def __init__(self, t: torch.Tensor, idx: dict[str, int], prefix: str = ""):
-        self.t, self.idx, self.prefix = t, idx, prefix
+    def __init__(self, t, idx: dict[str, int], prefix: str = ""):
+        self.t = t.unbind(0) if isinstance(t, torch.Tensor) else t  # one op for all row views
+        self.idx, self.prefix = idx, prefix
 
     def __getattr__(self, name: str) -> torch.Tensor:
         if name in ("t", "idx", "prefix"):

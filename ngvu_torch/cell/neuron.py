@@ -70,6 +70,18 @@ def flux_factor(P) -> float:
     return surface / (2.0 * P.faraday * volume) * 1e6 * 1e-6  # uA -> A (1e-6), M/s -> nM/ms (1e6)
 
 
+def membrane(v, m, h, n, P, i_app, extra_g=None, extra_ge=None):
+    """``(a, b)`` of the membrane potential: C dV/dt = I_app + sum g E - (sum g) V."""
+    g_na = P.g_na * m**3 * h
+    g_k = P.g_k * n**4
+    g_tot = g_na + g_k + P.g_l
+    ge_tot = g_na * P.e_na + g_k * P.e_k + P.g_l * P.e_l
+    if extra_g is not None:
+        g_tot = g_tot + extra_g
+        ge_tot = ge_tot + extra_ge
+    return (i_app + ge_tot) / P.c_m, g_tot / P.c_m + 0.0 * v
+
+
 def bouton_drift(s, P, i_app, glu_drive, gaba_drive, extra_g=None, extra_ge=None):
     """``(a, b)`` of every bouton state.
 
@@ -80,15 +92,8 @@ def bouton_drift(s, P, i_app, glu_drive, gaba_drive, extra_g=None, extra_ge=None
     """
     v = s.v
     am, bm, ah, bh, an, bn = hh_rates(v)
-    g_na = P.g_na * s.m**3 * s.h
-    g_k = P.g_k * s.n**4
-    g_tot = g_na + g_k + P.g_l
-    ge_tot = g_na * P.e_na + g_k * P.e_k + P.g_l * P.e_l
-    if extra_g is not None:
-        g_tot = g_tot + extra_g
-        ge_tot = ge_tot + extra_ge
     out = {
-        "v": ((i_app + ge_tot) / P.c_m, g_tot / P.c_m),
+        "v": membrane(v, s.m, s.h, s.n, P, i_app, extra_g, extra_ge),
         "m": (am, am + bm),
         "h": (ah, ah + bh),
         "n": (an, an + bn),

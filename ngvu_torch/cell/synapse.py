@@ -134,8 +134,9 @@ class Synapse:
 
     # ---- equations ----------------------------------------------------------------------------
     def _blocks(self, y, p):
-        P = lambda sub: Rows(p, self.pidx, sub + ".")  # noqa: E731
-        s = lambda pre: Rows(y, self.idx, pre)  # noqa: E731
+        prow, yrow = p.unbind(0), y.unbind(0)
+        P = lambda sub: Rows(prow, self.pidx, sub + ".")  # noqa: E731
+        s = lambda pre: Rows(yrow, self.idx, pre)  # noqa: E731
         return P, s
 
     def currents(self, y, p):
@@ -144,27 +145,34 @@ class Synapse:
         return postsynaptic.currents(s("post_"), P("postsynaptic"), s("glu_").v, s("gaba_").m,
                                      self.options.postsynaptic == "seed_coded")
 
-    def drift(self, t, y, p, f_r_glu=None, f_r_gaba=None):
+    def membrane_inputs(self, t, y, p) -> dict:
+        """Per bouton ``(I_app, extra_g, extra_ge)``: stimulus (uA/cm^2) and the authors' receptor
+        back-coupling into the Glu bouton (+g (V - E) as coded; zero in the paper preset)."""
+        P, s = self._blocks(y, p)
+        Pn, post, glu = P("neuron"), s("post_"), s("glu_")
+        t64 = torch.as_tensor(t, dtype=torch.float64, device=y.device)
+        block = postsynaptic.mg_block(glu.v, P("postsynaptic").mg, True)
+        extra_g = -(Pn.g_nmda_bouton * post.m_nmda * block + Pn.g_gabab_bouton * post.r_gabab)
+        extra_ge = -Pn.g_gabab_bouton * post.r_gabab * Pn.e_gabab_bouton  # E_NMDA = 0 mV
+        return {"glu": (stimulus.current(t64, P("stimulus"), "glu").to(y.dtype), extra_g, extra_ge),
+                "gaba": (stimulus.current(t64, P("stimulus"), "gaba").to(y.dtype), None, None)}
+
+    def drift(self, t, y, p, f_r_glu=None, f_r_gaba=None, membrane_in=None):
         """``(A, B)`` ``[n_state, batch]`` with ``dy/dt = A - B y`` (zero rows for discrete states)."""
         P, s = self._blocks(y, p)
         o = self.options
         Pn, Pr, Ps, Pa, Pg = P("neuron"), P("release"), P("postsynaptic"), P("astrocyte"), P("gliotransmission")
         glu, gaba, astro, post = s("glu_"), s("gaba_"), s("astro_"), s("post_")
-        t64 = torch.as_tensor(t, dtype=torch.float64, device=y.device)
-        i_glu = stimulus.current(t64, P("stimulus"), "glu").to(y.dtype)
-        i_gaba = stimulus.current(t64, P("stimulus"), "gaba").to(y.dtype)
+        membrane_in = membrane_in or self.membrane_inputs(t, y, p)
         zero = torch.zeros_like(glu.v)
         if o.bouton_ip3_drive == "cleft":  # authors: own cleft Glu (Glu bouton only), cleft GABA in both
             drives = {"glu": (glu.cleft, gaba.cleft), "gaba": (zero, gaba.cleft)}
         else:  # paper: extra-synaptic (astrocytic) Glu in both boutons
             drives = {"glu": (astro.glu, gaba.cleft), "gaba": (astro.glu, gaba.cleft)}
-        block = postsynaptic.mg_block(glu.v, Ps.mg, True)
-        extra_g = -(Pn.g_nmda_bouton * post.m_nmda * block + Pn.g_gabab_bouton * post.r_gabab)
-        extra_ge = -Pn.g_gabab_bouton * post.r_gabab * Pn.e_gabab_bouton  # E_NMDA = 0 mV
         terms = {}
-        for tr, st, i_app, f_r in (("glu", glu, i_glu, f_r_glu), ("gaba", gaba, i_gaba, f_r_gaba)):
-            eg = (extra_g, extra_ge) if tr == "glu" else (None, None)
-            d = neuron.bouton_drift(st, Pn, i_app, drives[tr][0], drives[tr][1], *eg)
+        for tr, st, f_r in (("glu", glu, f_r_glu), ("gaba", gaba, f_r_gaba)):
+            i_app, eg, ege = membrane_in[tr]
+            d = neuron.bouton_drift(st, Pn, i_app, drives[tr][0], drives[tr][1], eg, ege)
             d.update(release.recycling_drift(st, _transmitter(Pr, tr), zero if f_r is None else f_r))
             terms.update({f"{tr}_{k}": v for k, v in d.items()})
         d = astrocyte.astrocyte_drift(astro, Pa, glu.cleft, gaba.cleft, abs_h=o.noise_form == "seed")
@@ -193,21 +201,28 @@ class Synapse:
         Pr = P("release")
         new_rows = {}
         f_r, jumps, events = {}, {}, {}
+        u = rng.uniform(keys, k, y.dtype)  # [N_STREAMS, batch]
         for j, tr in enumerate(("glu", "gaba")):
             st = s(f"{tr}_")
             R = _transmitter(Pr, tr)
             if o.events:
-                u = [rng.uniform(keys[3 * j + m], k, y.dtype) for m in range(3)]
                 x1, x2, t_since, f, jump, n = release.release_events(
-                    st, st.c, st.v, dt, u[0], u[1], u[2], R, o.seed, Pr.v_thresh)
+                    st, st.c, st.v, dt, u[3 * j], u[3 * j + 1], u[3 * j + 2], R, o.seed, Pr.v_thresh)
             else:
                 x1, x2, f, jump, n = st.x1, st.x2, None, None, torch.zeros_like(st.c)
                 t_since = torch.clamp(st.t_since + dt, max=1e6)
             new_rows.update({f"{tr}_x1": x1, f"{tr}_x2": x2, f"{tr}_t_since": t_since})
             f_r[tr], jumps[tr], events[tr] = f, jump, (n > 0).to(y.dtype)
-        a, b = self.drift(t, y, p, f_r["glu"], f_r["gaba"])
+        membrane_in = self.membrane_inputs(t, y, p)
+        a, b = self.drift(t, y, p, f_r["glu"], f_r["gaba"], membrane_in)
         y_new = exp_step(y, a, b, dt)
         rows = list(y_new.unbind(0))
+        # Rush-Larsen ordering: the membranes step with the gates already advanced (gates first).
+        for tr in ("glu", "gaba"):
+            iv = self.idx[f"{tr}_v"]
+            g = [rows[self.idx[f"{tr}_{x}"]] for x in ("m", "h", "n")]
+            a_v, b_v = neuron.membrane(y[iv], *g, P("neuron"), *membrane_in[tr])
+            rows[iv] = exp_step(y[iv], a_v, b_v, dt)
         for name, v in new_rows.items():
             rows[self.idx[name]] = v
         for tr in ("glu", "gaba"):
@@ -217,7 +232,7 @@ class Synapse:
                 rows[iR], rows[iE] = rows[iR] - moved, rows[iE] + moved
         if o.noise:
             ih = self.idx["astro_h"]
-            xi = rng.normal(keys[6], keys[7], k, y.dtype)
+            xi = rng.box_muller(u[6], u[7])
             h = rows[ih] + astrocyte.ip3r_noise(s("astro_"), P("astrocyte"), xi, dt, o.noise_form == "seed")
             rows[ih] = h if o.noise_form == "seed" else h.clamp(0.0, 1.0)
         y_new = torch.stack(rows)

@@ -5,6 +5,11 @@ approximation W (it is a W-method), gamma = 1 + 1/sqrt(2)::
 
     W = I - gamma h J,   W k1 = f(y),   W k2 = f(y + h k1) - 2 k1,   y1 = y + h (3/2 k1 + 1/2 k2)
 
+with the embedded first-order solution y + h k1 as local error estimate. :func:`ros2_adaptive`
+advances a whole slow step h and bisects it, per column, where the estimate (or the physical-range
+check) rejects the step, so a fixed exchange step of tens of ms stays accurate through fast events
+(Ca spikes) without slowing the quiet columns.
+
 J = df/dy per batch column by one-sided finite differences, evaluated in a single call of ``f`` on a
 widened state ``[n, n + 1, batch]`` (slot 0 unperturbed, slot c + 1 with y_c perturbed by
 sqrt(eps) max(|y_c|, floor)); ``f`` must therefore act column-wise on any trailing shape (parameter and
@@ -39,8 +44,9 @@ def jacobian(f: Callable[[torch.Tensor], torch.Tensor], y: torch.Tensor, floor: 
     return f0, jac.permute(2, 0, 1)
 
 
-def ros2_step(f: Callable[[torch.Tensor], torch.Tensor], y: torch.Tensor, h: float) -> torch.Tensor:
-    """One ROS2 step of length ``h`` for the autonomous system dy/dt = f(y)."""
+def ros2_step(f: Callable[[torch.Tensor], torch.Tensor], y: torch.Tensor, h: float):
+    """One ROS2 step of length ``h`` for dy/dt = f(y): ``(y1, err)`` with the embedded first-order
+    error estimate err = y1 - (y + h k1) = h (k1 + k2)/2."""
     f0, jac = jacobian(f, y)
     n = y.shape[0]
     w = torch.eye(n, dtype=y.dtype, device=y.device) - (GAMMA * h) * jac
@@ -51,22 +57,22 @@ def ros2_step(f: Callable[[torch.Tensor], torch.Tensor], y: torch.Tensor, h: flo
 
     k1 = solve(f0)
     k2 = solve(f(y + h * k1) - 2.0 * k1)
-    return y + h * (1.5 * k1 + 0.5 * k2)
+    return y + h * (1.5 * k1 + 0.5 * k2), 0.5 * h * (k1 + k2)
 
 
-def ros2_step_guarded(make_f, y: torch.Tensor, h: float, ok, max_splits: int = 6) -> torch.Tensor:
-    """ROS2 step of ``h``; columns that were ``ok`` before but not after are redone with 2, 4, ...,
-    2**max_splits substeps (only those columns). ``make_f(idx)`` returns f for the columns ``idx``
-    (``None``: all); ``ok(y)`` gives a boolean per column. Columns still failing keep their last try."""
-    y1 = ros2_step(make_f(None), y, h)
-    bad = ok(y) & ~ok(y1)
-    for k in range(1, max_splits + 1):
-        if not bool(bad.any()):
-            break
-        idx = bad.nonzero().squeeze(1)
-        f, ys, m = make_f(idx), y[:, idx], 2**k
-        for _ in range(m):
-            ys = ros2_step(f, ys, h / m)
-        y1[:, idx] = ys
-        bad[idx] = ~ok(ys)
+def ros2_adaptive(make_f, y: torch.Tensor, h: float, accept, depth: int = 8, idx=None) -> torch.Tensor:
+    """Advance by ``h`` with ROS2; every column whose step is not accepted is redone as two half steps,
+    recursively (at most 2**depth substeps, only for those columns).
+
+    ``make_f(idx)`` returns f for the columns ``idx`` of the full batch (``None``: all);
+    ``accept(y0, y1, err)`` gives a boolean per column (error below tolerance, state physical). Columns
+    still rejected at full depth keep their last try (the caller's status check flags them)."""
+    y1, err = ros2_step(make_f(idx), y, h)
+    bad = ~accept(y, y1, err)
+    if depth == 0 or not bool(bad.any()):
+        return y1
+    sub = bad.nonzero().squeeze(1)
+    where = sub if idx is None else idx[sub]
+    ys = ros2_adaptive(make_f, y[:, sub], 0.5 * h, accept, depth - 1, where)
+    y1[:, sub] = ros2_adaptive(make_f, ys, 0.5 * h, accept, depth - 1, where)
     return y1

@@ -62,10 +62,8 @@ def uniform(keys: torch.Tensor, step: torch.Tensor, dtype) -> torch.Tensor:
     return u.clamp(min=torch.finfo(dtype).tiny, max=1.0 - torch.finfo(dtype).eps)
 
 
-def normal(keys_a: torch.Tensor, keys_b: torch.Tensor, step: torch.Tensor, dtype) -> torch.Tensor:
-    """Standard normals by Box-Muller from two counter streams."""
-    u1 = uniform(keys_a, step, dtype)
-    u2 = uniform(keys_b, step, dtype)
+def box_muller(u1: torch.Tensor, u2: torch.Tensor) -> torch.Tensor:
+    """Standard normals from two independent uniforms."""
     return torch.sqrt(-2.0 * torch.log(u1)) * torch.cos((2.0 * math.pi) * u2)
 
 
