@@ -169,18 +169,35 @@ def test_steady_limit_matches_independent_network_solve(tmp_path):
 
 
 def test_members_are_independent():
-    """Member 1 of a batch (its own E, R0, R_T, C_T, inflow scale, hence its own dt) equals it alone."""
-    kw = dict(beats=2, tol=1e-12, overrides={"arterial.period": 0.5}, samples_per_beat=20)
-    f = {"young_modulus": [1.0, 1.25, 0.8], "radius": [1.0, 0.95, 1.05], "rt": [1.0, 1.1, 0.9],
-         "ct": [1.0, 0.8, 1.2], "inflow": [1.0, 0.9, 1.1]}
-    batch = simulate(members=3, factors=f, **kw)
-    alone = simulate(members=1, factors={k: v[1:2] for k, v in f.items()}, **kw)
-    assert len(set(batch.steps_per_beat.tolist())) == 3  # really different steps
-    assert int(batch.steps_per_beat[1]) == int(alone.steps_per_beat[0])
-    torch.testing.assert_close(batch.flow[1], alone.flow[0], rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(batch.pressure[1], alone.pressure[0], rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(batch.mean_outlet_flow[1], alone.mean_outlet_flow[0], rtol=1e-12, atol=0)
+    """Member 1 of a batch equals the same parameters run alone. The members differ in E, R0, R_T,
+    C_T and inflow scale, hence in dt (steps per beat) and in the beats to periodicity: member 1
+    stops (is frozen) two beats before member 0 (short 0.3 s beats to stay cheap)."""
+    kw = dict(beats=12, tol=1e-2, overrides={"arterial.period": 0.3, "arterial.systole_fraction": 0.5},
+              samples_per_beat=20, cells_per_cm=1.0)
+    f = {"young_modulus": [1.0, 1.25], "radius": [1.0, 0.95], "rt": [1.0, 1.1], "ct": [0.2, 4.0],
+         "inflow": [1.0, 0.9]}
+    batch = simulate(members=2, factors=f, **kw)
+    alone = simulate(members=1, factors={k: v[1:] for k, v in f.items()}, **kw)
+    assert bool(batch.converged.all())
+    assert int(batch.beats[0]) > int(batch.beats[1]) == int(alone.beats[0])
+    assert int(batch.steps_per_beat[0]) != int(batch.steps_per_beat[1]) == int(alone.steps_per_beat[0])
+    for name in ("flow", "pressure", "mean_outlet_flow", "q0_vessel37_from_start"):
+        torch.testing.assert_close(getattr(batch, name)[1], getattr(alone, name)[0], rtol=1e-12, atol=1e-12)
     assert not torch.allclose(batch.flow[0], batch.flow[1])
+
+
+def test_float32_stays_within_tolerance_of_float64():
+    """Throughput dtype: float32 pressures and flows at every site within 2e-3 of the float64 beat
+    range (two short beats; measured 1.1e-3, small cerebral vessels, where neighbouring cells' areas
+    differ by ~1e-5 relative); at periodicity Q0 agrees to 1.3e-4 (benchmark --accuracy)."""
+    kw = dict(beats=2, tol=1e-12, overrides={"arterial.period": 0.3, "arterial.systole_fraction": 0.5},
+              samples_per_beat=20)
+    r64, r32 = simulate(dtype=torch.float64, **kw), simulate(dtype=torch.float32, **kw)
+    assert r32.flow.dtype == torch.float32
+    for name in ("flow", "pressure"):
+        x64, x32 = getattr(r64, name)[0], getattr(r32, name)[0].double()
+        scale = (x64.amax(-1) - x64.amin(-1)).clamp_min(1e-3 * x64.abs().amax())
+        assert float(((x32 - x64).abs().amax(-1) / scale).max()) < 2e-3, name
 
 
 @pytest.mark.parametrize("kwargs, message", [
