@@ -34,6 +34,7 @@ flagged by the status check.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from ..state import StateSchema, Var
@@ -72,6 +73,17 @@ def _calmodulin(ca, q):
     phi = 1.0 + q1 * ca + q12 * ca**2 + q123 * ca**3 + q1234 * ca**4
     dphi = q1 + 2.0 * q12 * ca + 3.0 * q123 * ca**2 + 4.0 * q1234 * ca**3
     return phi / dphi
+
+
+def nnos_pole(q) -> float:
+    """Neuronal Ca (uM) where the nNOS activation V CaM/(K_actNOS + CaM) has its first pole below 0:
+    the largest negative real root of phi + K_actNOS phi' (-inf if none). Only a negative Ca_n (seed
+    NMDA sign) can reach it; the status check flags a member that does."""
+    q1, q2, q3, q4, k = (q[n] for n in ("Q_1", "Q_2", "Q_3", "Q_4", "K_actNOS"))
+    c = [q1 * q2 * q3 * q4, q1 * q2 * q3 + 4 * k * q1 * q2 * q3 * q4, q1 * q2 + 3 * k * q1 * q2 * q3,
+         q1 + 2 * k * q1 * q2, 1.0 + k * q1]
+    roots = [r.real for r in np.roots(c) if abs(r.imag) <= 1e-9 * abs(r) and r.real < 0]
+    return max(roots) if roots else -float("inf")
 
 
 def shear_activation(tau_w, q):

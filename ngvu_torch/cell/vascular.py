@@ -37,7 +37,7 @@ import torch
 
 from ..errors import ConfigError
 from ..integrate import status as st
-from ..integrate.implicit import ros2_step, ros2_step_guarded
+from ..integrate.implicit import jacobian, ros2_adaptive
 from ..params.loader import ParamSet
 from ..units import pa_to_mmhg
 from . import crossbridge, endfoot, nitric_oxide, smc_ec, wall
@@ -77,6 +77,11 @@ class Vascular:
     schema = SCHEMA
     input_names = INPUT_NAMES
     submodels = SUBMODELS
+    rtol = 1e-3  # local error tolerance of the bisection inside one slow step
+    # state magnitude (state units) below which the error tolerance is absolute: 1e-3 for open
+    # probabilities and myosin/sGC fractions, 1e-6 for everything else
+    floor = torch.tensor([1e-3 if n in ("w_smc", "mp", "amp", "am", "e_b", "e_6c") else 1e-6
+                          for n in SCHEMA.names], dtype=torch.float64)[:, None]
 
     def __init__(self, params: ParamSet, preset: str):
         if preset not in PRESETS:
@@ -92,6 +97,7 @@ class Vascular:
         self._short = tuple(short)
         self._idx = {n: i for i, n in enumerate(self.param_names)}
         self._check(params)
+        self.ca_n_pole = nitric_oxide.nnos_pole(params.values("nitric_oxide"))
 
     # ------------------------------------------------------------------ parameters
     @staticmethod
@@ -156,27 +162,36 @@ class Vascular:
         d |= nitric_oxide.rates(s, q, u["glu_cleft"], s["ca_ec"], radius, u["wss"], q["Farad"], q["R_gas"])
         return torch.stack([d[n].expand(y.shape[1:]) for n in SCHEMA.names])
 
-    def step(self, y, p, inputs=None, dt_s: float = 0.05):
+    def step(self, y, p, inputs=None, dt_s: float = 0.05, clamp_radius: bool = False, rtol: float | None = None):
         """One L-stable ROS2 step of ``dt_s`` seconds with the inputs held (time-averaged) over it.
 
-        A column that the step would take out of its physical range is redone with substeps
-        (:func:`ngvu_torch.integrate.implicit.ros2_step_guarded`)."""
+        Columns whose ROS2 error estimate exceeds ``rtol`` (default :attr:`rtol`, relative to
+        |y| + :attr:`floor` in state units) or that would leave their physical range are bisected
+        (:func:`ngvu_torch.integrate.implicit.ros2_adaptive`). ``clamp_radius`` holds R fixed."""
+        rtol = self.rtol if rtol is None else rtol
         u = self._inputs(p, inputs)
         width = y.shape[1]
+        keep = torch.ones(len(SCHEMA), dtype=y.dtype, device=y.device)
+        keep[SCHEMA.idx["radius"]] = 0.0 if clamp_radius else 1.0
 
         def make_f(idx):
-            if idx is None:
-                return lambda z: self.rhs(z, p, u)
-            pick = {k: (v[idx] if v.numel() == width > 1 else v) for k, v in u.items()}
-            pp = p[:, idx] if p.shape[1] == width > 1 else p
-            return lambda z: self.rhs(z, pp, pick)
+            pick = u if idx is None else {k: (v[idx] if v.numel() == width > 1 else v) for k, v in u.items()}
+            pp = p if idx is None or p.shape[1] == 1 else p[:, idx]
+            return lambda z: self.rhs(z, pp, pick) * keep.view(-1, *([1] * (z.dim() - 1)))
 
-        return ros2_step_guarded(make_f, y, dt_s, lambda z: self.status(z) == st.OK)
+        def accept(y0, y1, err):
+            small = (err.abs() / (rtol * (y1.abs() + self.floor.to(y1)))).amax(dim=0) <= 1.0
+            return (small & (self.status(y1) == st.OK)) | (self.status(y0) != st.OK)
+
+        return ros2_adaptive(make_f, y, dt_s, accept)
 
     def status(self, y):
-        """Per-column status codes (:mod:`ngvu_torch.integrate.status`) of ``y``."""
+        """Per-column status codes (:mod:`ngvu_torch.integrate.status`) of ``y``: non-finite, out of the
+        schema ranges, or neuronal Ca at/below the nNOS activation pole (:func:`nitric_oxide.nnos_pole`)."""
         lo, hi = SCHEMA.bounds(y.dtype, y.device)
-        return st.check_state(y, lo, hi)
+        code = st.check_state(y, lo, hi)
+        pole = (y[SCHEMA.idx["ca_n"]] <= self.ca_n_pole) & (code == st.OK)
+        return torch.where(pole, torch.full_like(code, st.OUT_OF_RANGE), code)
 
     def advance(self, y, p, inputs, dt_s, status):
         """Step, then freeze every column whose status is not OK (its state stays at the last good value)."""
@@ -220,16 +235,12 @@ class Vascular:
         """Resting state at the given radius: clamp R, relax the rest to steady state by L-stable steps of
         growing length (pseudo-transient continuation), then calibrate R0_pas (:func:`wall.calibrated_r0_pas`)."""
         u = self._inputs(p, inputs)
-        keep = torch.ones(len(SCHEMA), 1, dtype=y.dtype, device=y.device)
-        keep[SCHEMA.idx["radius"]] = 0.0
-
-        def f(z):
-            return self.rhs(z, p, u) * keep
-
-        for k in range(80):
-            y = ros2_step(f, y, min(0.05 * 1.25**k, 200.0))
+        for k in range(120):
+            y = self.step(y, p, u, min(0.05 * 1.1**k, 20.0), clamp_radius=True, rtol=math.inf)
+        f = self.rhs(y, p, u)
+        f[SCHEMA.idx["radius"]] = 0.0
         scale = y.abs().clamp_min(1e-3)
-        res = (f(y).abs() / scale).max(dim=0).values
+        res = (f.abs() / scale).max(dim=0).values
         if not bool(torch.isfinite(y).all()) or bool((res > 1e-6).any()):
             b = int(torch.argmax(torch.nan_to_num(res, nan=math.inf)))
             raise ConfigError(f"paper preset: no steady resting state for unit {b} (relative residual "
@@ -241,6 +252,16 @@ class Vascular:
         y = y.clone()
         y[SCHEMA.idx["r0_pas"]] = wall.calibrated_r0_pas(
             s["radius"], crossbridge.active_fraction(s, q), u["p_transmural"].expand_as(s["radius"]), q)
+        # an L-stable march can settle on an unstable equilibrium: require linear stability of the rest
+        jac = jacobian(lambda z: self.rhs(z, p, u), y)[1]
+        keep = [i for i, n in enumerate(SCHEMA.names) if n != "r0_pas"]
+        growth = torch.linalg.eigvals(jac[:, keep][:, :, keep]).real.amax(dim=1)
+        if bool((growth > 1e-6).any()):
+            b = int(torch.argmax(growth))
+            raise ConfigError(f"paper preset: the resting state of unit {b} is unstable (growth rate "
+                              f"{float(growth[b]):.3g} /s, e.g. vasomotion for smc_ec.J_PLC = "
+                              f"{float(self.row(p, 'smc_ec.J_PLC').reshape(-1)[0]):g} uM/s); a resting radius "
+                              "cannot be calibrated to the segment radius")
         return y
 
 

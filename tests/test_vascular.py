@@ -1,0 +1,219 @@
+"""Vascular block (ngvu_torch/cell/vascular.py): seed reproduction, paper calibration, an independent
+scipy Radau solve, the multirate step and bad-input handling."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.integrate import solve_ivp
+
+from ngvu_torch.cell.vascular import SCHEMA, SUBMODELS, Vascular
+from ngvu_torch.errors import ConfigError
+from ngvu_torch.integrate import status as st
+from ngvu_torch.integrate.implicit import jacobian
+from ngvu_torch.params.loader import load_params
+
+
+def block(preset, **overrides):
+    v = Vascular(load_params(SUBMODELS, preset, overrides), preset)
+    return v, v.param_table()
+
+
+def read_csv(path):
+    rows = [r for r in csv.reader(open(path)) if r and not r[0].startswith("#")]
+    return {h: np.array([float(r[i]) for r in rows[1:]]) for i, h in enumerate(rows[0])}
+
+
+def t_(x):
+    return torch.tensor([x], dtype=torch.float64)
+
+
+# ---------------------------------------------------------------------------------------- seed
+@pytest.fixture(scope="module")
+def seed_windows(shared_dir):
+    """Vessel-1 astrocytic Ca per 0.05-s window (end-of-window sample) and the authors' converged NVC replay."""
+    d = read_csv(shared_dir / "reference/seed_ngvu_outputs/seed_ngvu_vessel1_subset_0p05s.csv")
+    fine = read_csv(shared_dir / "reference/seed_ngvu_outputs/seed_ngvu_vessel1_astro_ca_10ms.csv")
+    # the window inputs are the 10-ms trace sampled at each window end t_b (to 1e-4: in some windows
+    # the seed's synapse takes 5001 steps, 0.01 ms more than its clock)
+    ends = np.searchsorted(fine["t_ms"], np.round(d["t_s"] * 1000.0))
+    np.testing.assert_allclose(fine["Ca_astro_nM_seed1"][ends], d["Ca_astro_nM_seed1"], rtol=1e-4)
+    return d
+
+
+def seed_run(seed_windows, substeps=1):
+    v, p = block("seed")
+    y = v.init_state(p, [4.5])
+    radius = []
+    for ca_nm in seed_windows["Ca_astro_nM_seed1"]:
+        u = {"ca_astro": t_(ca_nm * 1e-3), "glu_cleft": t_(0.0)}
+        for _ in range(substeps):
+            y = v.step(y, p, u, 0.05 / substeps)
+        radius.append(float(v.observables(y)["radius"][0]))
+    return np.array(radius), v.status(y)
+
+
+def test_seed_radius_collapse_follows_authors(seed_windows):
+    """Seed preset driven by the authors' astrocytic Ca (50-ms windows, end-of-window sampling): the
+    radius follows their converged replay 4.500 -> 2.832 (0.5 s) -> 2.152 (1 s) -> 1.788 (2 s) -> 1.758 um
+    (2.5 s) within 0.5 %, and within 0.5 % at every window."""
+    r, status = seed_run(seed_windows)
+    assert int(status[0]) == st.OK
+    t = seed_windows["t_s"]
+    for when, ref in ((0.5, 2.832), (1.0, 2.152), (2.0, 1.788), (2.5, 1.758)):
+        k = int(np.argmin(abs(t - when)))
+        assert abs(r[k] / ref - 1.0) < 5e-3, (when, r[k], ref)
+    assert np.max(abs(r / seed_windows["R_um_seed1"] - 1.0)) < 5e-3
+
+
+def test_seed_multirate_halving_dt(seed_windows):
+    """Halving the slow step (two 25-ms steps per 50-ms exchange window) changes R(t) by < 0.5 %."""
+    r1, _ = seed_run(seed_windows, 1)
+    r2, _ = seed_run(seed_windows, 2)
+    assert np.max(abs(r1 / r2 - 1.0)) < 5e-3
+
+
+def test_seed_nmda_pole_gives_status_not_crash():
+    """The seed's wrong-signed NMDA current lowers neuronal Ca; a caught glutamate sample (0.14 mM held
+    for the 50-ms window) drives it below 0, through the pole of the code's Adair-CaM nNOS activation:
+    that member ends with a status code and is frozen, the others go on (glutamate 1 uM only lowers Ca_n)."""
+    v, p = block("seed")
+    assert -1e-4 < v.ca_n_pole < 0.0
+    y = v.init_state(p, torch.full((4,), 3.0, dtype=torch.float64))
+    status = torch.zeros(4, dtype=torch.int8)
+    glu = torch.tensor([0.0, 1e-3, 0.14, 50.0], dtype=torch.float64)  # mM
+    ca = torch.full((4,), 0.06, dtype=torch.float64)
+    for _ in range(4):
+        y, status = v.advance(y, p, {"ca_astro": ca, "glu_cleft": glu}, 0.05, status)
+    assert status.tolist() == [st.OK, st.OK, st.OUT_OF_RANGE, st.OUT_OF_RANGE]
+    assert bool(torch.isfinite(y).all())
+    ca_n = y[SCHEMA.idx["ca_n"]]
+    assert 0.0 < float(ca_n[1]) < float(ca_n[0]) - 1e-3  # glutamate lowers neuronal Ca in the seed
+    assert float(v.observables(y)["radius"][0]) < 3.0  # the healthy members kept moving
+
+
+# ---------------------------------------------------------------------------------------- paper
+def brain99_radius_classes(shared_dir):
+    d = read_csv(shared_dir / "data/brain99/brain99_segments.csv")
+    return sorted(set(d["radius_um"].tolist()))
+
+
+def test_paper_rest_equals_segment_radius(shared_dir):
+    """Paper preset: R0_pas is calibrated per unit so that the resting radius equals the segment radius
+    (every brain99 radius class, 2-4.5 um) within 1 %, and stays there for 60 s; no state leaves its range."""
+    radii = torch.tensor(brain99_radius_classes(shared_dir), dtype=torch.float64)
+    assert radii.min() >= 2.0 and radii.max() <= 4.5 and radii.numel() >= 5
+    v, p = block("paper")
+    y = v.init_state(p, radii)
+    status = torch.zeros(radii.numel(), dtype=torch.int8)
+    for _ in range(600):
+        y, status = v.advance(y, p, None, 0.1, status)
+    assert bool((status == st.OK).all())
+    np.testing.assert_allclose(v.observables(y)["radius"].numpy(), radii.numpy(), rtol=1e-2)
+    # the calibrated wall is radius-specific: a tenfold smaller vessel than Dormanns' 20 um
+    assert bool((y[SCHEMA.idx["r0_pas"]] < 5.0).all())
+
+
+def test_paper_against_scipy_radau():
+    """Frozen synaptic inputs (astrocytic Ca 0.2 uM, cleft glutamate 1 mM) from the paper resting state:
+    the slow steps (100 ms) agree with an independent scipy Radau solve (rtol 1e-9) of the same
+    right-hand side within 0.5 % on the radius over 100 s."""
+    v, p = block("paper")
+    y0 = v.init_state(p, [3.0])
+    u = {"ca_astro": t_(0.2), "glu_cleft": t_(1.0)}
+    times = np.arange(0.0, 100.0 + 1e-9, 5.0)
+
+    def f(_, x):
+        return v.rhs(torch.from_numpy(x)[:, None], p, u)[:, 0].numpy()
+
+    def jac(_, x):
+        return jacobian(lambda z: v.rhs(z, p, u), torch.from_numpy(x)[:, None])[1][0].numpy()
+
+    ref = solve_ivp(f, (0.0, 100.0), y0[:, 0].numpy(), method="Radau", rtol=1e-9, atol=1e-12 * np.maximum(
+        abs(y0[:, 0].numpy()), 1.0), jac=jac, t_eval=times)
+    assert ref.success
+    r_ref = ref.y[SCHEMA.idx["radius"]]
+    assert np.ptp(r_ref) > 0.03 * r_ref[0]  # the inputs move the radius: a real test
+    y, r = y0, [float(y0[SCHEMA.idx["radius"], 0])]
+    for k in range(1, 1001):
+        y = v.step(y, p, u, 0.1)
+        if k % 50 == 0:
+            r.append(float(y[SCHEMA.idx["radius"], 0]))
+    assert np.max(abs(np.array(r) / r_ref - 1.0)) < 5e-3
+
+
+def test_paper_multirate_halving_dt():
+    """Paper preset under a stimulus that triggers an SMC Ca spike (CICR) after ~12 s: halving the slow
+    step (100 -> 50 ms) changes R(t) by < 0.5 % (the step bisects itself through the spike)."""
+    v, p = block("paper")
+    y0 = v.init_state(p, [2.5])
+    u = {"ca_astro": t_(0.3), "glu_cleft": t_(0.2)}
+    out = []
+    for n in (1, 2):
+        y, r = y0, []
+        for _ in range(160):
+            for _ in range(n):
+                y = v.step(y, p, u, 0.1 / n)
+            r.append(float(y[SCHEMA.idx["radius"], 0]))
+        out.append(np.array(r))
+    assert np.ptp(out[1]) > 0.01 * out[1][0]
+    assert np.max(abs(out[0] / out[1] - 1.0)) < 5e-3
+
+
+# ---------------------------------------------------------------------------------------- checks
+def test_observables_units_and_conservation():
+    v, p = block("dormanns2016")
+    y = v.init_state(p, [24.8])
+    for _ in range(20):
+        y = v.step(y, p, None, 0.1)
+    o = v.observables(y)
+    assert set(o) == {"radius", "ca_smc", "ca_ec", "ip3_smc", "ip3_ec", "v_smc", "v_ec", "no_smc", "cgmp_smc",
+                      "f_r", "k_perivascular"}
+    s = SCHEMA.as_dict(y)
+    assert 0.0 <= float(s["mp"] + s["amp"] + s["am"]) <= 1.0  # M = 1 - Mp - AMp - AM >= 0
+    assert 0.0 <= float(s["e_b"] + s["e_6c"]) <= 1.0
+    assert 1.0 < float(o["k_perivascular"]) < 20.0  # mM, not uM
+    assert SCHEMA.vars[SCHEMA.idx["radius"]].units == "um"
+
+
+@pytest.mark.parametrize("bad", [0.0, -2.0, math.nan, math.inf])
+def test_bad_radius(bad):
+    v, p = block("paper")
+    with pytest.raises(ConfigError, match="radius"):
+        v.init_state(p, [3.0, bad])
+
+
+@pytest.mark.parametrize("overrides, match", [
+    ({"wall.constant_area": 0.5}, "switch"),
+    ({"nitric_oxide.nmda_sign": 0.0}, "nmda_sign"),
+    ({"wall.E_act": 1000.0}, "E_act"),
+    ({"crossbridge.F_r_max": 0.5}, "F_r_max"),
+    ({"nitric_oxide.r_l_fixed": 0.0, "nitric_oxide.lumen_radius_scale": 0.0}, "r_l"),
+])
+def test_inconsistent_parameters(overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        block("paper", **overrides)
+
+
+def test_bad_preset_and_inputs():
+    with pytest.raises(ConfigError, match="preset"):
+        Vascular(load_params(SUBMODELS, "seed"), "paper")
+    with pytest.raises(ConfigError, match="preset"):
+        Vascular(load_params(SUBMODELS, "paper"), "nvu12")
+    v, p = block("paper")
+    y = v.init_state(p, [3.0])
+    with pytest.raises(ConfigError, match="unknown vascular input"):
+        v.rhs(y, p, {"glutamate": t_(1.0)})
+    va, pa = block("paper", **{"wall.constant_area": 1.0})
+    with pytest.raises(ConfigError, match="constant_area"):
+        va.init_state(pa, [3.0])
+
+
+def test_paper_oscillating_rest_cannot_be_calibrated():
+    """With the SR uptake on SMC Ca (Dormanns), J_PLC = 0.4 uM/s gives Koenigsberger vasomotion: the rest is
+    unstable (an L-stable march would still settle on it), so no resting radius can be calibrated."""
+    v, p = block("paper", **{"smc_ec.J_PLC": 0.4, "smc_ec.uptake_astro": 0.0})
+    with pytest.raises(ConfigError, match="J_PLC"):
+        v.init_state(p, [3.0])
