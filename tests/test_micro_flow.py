@@ -186,7 +186,7 @@ def test_brain99_flow_matches_the_notes_network_check(net, solved):
     comp = flow.bc.components
     p = s.p_vessel[0].numpy() / MMHG_TO_PA
     main, iso = (0, 1) if (comp == 0).sum() > (comp == 1).sum() else (1, 0)
-    assert np.ptp(p[comp == main]) == pytest.approx(43.7, abs=0.1)  # we get 43.63 (leakage-free: same)
+    assert np.ptp(p[comp == main]) == pytest.approx(43.7, abs=0.1)  # 43.63 coupled, 43.65 leakage-free
     assert np.ptp(p[comp == iso]) == pytest.approx(3.2, abs=0.05)
     q = s.flow[0].abs().numpy() * nl_min
     assert q.max() == pytest.approx(4.9, abs=0.05)

@@ -184,16 +184,18 @@ class CoupledFlow:
         return self._derive(radii, x, q_in, it, res)
 
     def _level_conditions(self, x: torch.Tensor) -> torch.Tensor:
-        """Fix (lambda, t) so that each component's weighted mean p1 equals the target."""
+        """Coefficients [B, C] = (lambda_1..lambda_(C-1), t) that give each component's weighted
+        mean p1 the target value."""
         m = self._t(self.bc.mean_weights)  # [C, n1]
         mx = torch.einsum("cn,bnk->bck", m, x[:, : self.n1])  # [B, C, K]
-        n_c = m.shape[0]
         lhs = torch.cat([mx[:, :, 1:], torch.ones_like(mx[:, :, :1])], dim=2)  # [B, C, C]
-        target = self.p.mean_pressure - mx[:, :, 0]
-        coef = torch.linalg.solve(lhs, target)  # [B, C]: lambda_1..lambda_(C-1), t
-        return x[:, :, 0] + (x[:, :, 1:] * coef[:, None, : n_c - 1]).sum(dim=2) + coef[:, None, -1]
+        return torch.linalg.solve(lhs, self.p.mean_pressure - mx[:, :, 0])
 
     def _solve_krylov(self, a: BatchedMatrix, rhs: torch.Tensor, rtol, maxiter):
+        """PCG on the superposition columns, then the level conditions. The transfer columns d_c
+        enter multiplied by lambda_c (the small net leakage of a component) and carry level
+        offsets ~ 1/(L_p S) that limit their attainable residual, so they get 1e3 rtol; the
+        returned residual is that of the combined solution against its own right-hand side."""
         alpha = float(self.tissue_coupling.mean())
         u = 1.0 / np.sqrt(self.n)
         pre = BlockJacobi.build(a, self.n1, self.tissue_inverse, self.tissue_coupling[None].expand(a.batch, -1))
@@ -202,8 +204,15 @@ class CoupledFlow:
         def matvec(v):
             return (a @ v).add_(v.sum(dim=1, keepdim=True), alpha=alpha * u * u)
 
-        x, info = cg(matvec, pre, rhs, weight, rtol=rtol, maxiter=maxiter)
-        return self._level_conditions(x), info.iterations, float(info.relative_residual.max())
+        tol = torch.full((rhs.shape[2],), 1e3 * rtol, dtype=rhs.dtype, device=rhs.device)
+        tol[0] = rtol
+        x, info = cg(matvec, pre, rhs, weight, rtol=tol, maxiter=maxiter)
+        coef = self._level_conditions(x)
+        n_c = coef.shape[1]
+        p = x[:, :, 0] + (x[:, :, 1:] * coef[:, None, : n_c - 1]).sum(dim=2) + coef[:, None, -1]
+        b = rhs[:, :, 0] + (rhs[:, :, 1:] * coef[:, None, : n_c - 1]).sum(dim=2)
+        res = ((b - (a @ p[..., None])[..., 0]) * weight).norm(dim=1) / (b * weight).norm(dim=1)
+        return p, info.iterations, float(res.max())
 
     def _solve_direct(self, a: BatchedMatrix, rhs: torch.Tensor) -> torch.Tensor:
         """Bordered system [[A, -D], [M, 0]] with the last (dependent) tissue row dropped."""

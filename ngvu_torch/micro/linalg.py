@@ -52,9 +52,11 @@ class BatchedMatrix:
         self.pattern, self.values = pattern, values
         b, n, nnz = values.shape[0], pattern.n, pattern.nnz
         dev = values.device
-        crow = (pattern.crow[:-1].to(dev)[None] + nnz * torch.arange(b, device=dev)[:, None]).reshape(-1)
-        crow = torch.cat([crow, torch.tensor([b * nnz], device=dev)])
-        col = (pattern.col.to(dev)[None] + n * torch.arange(b, device=dev)[:, None]).reshape(-1)
+        idx = torch.int32 if b * max(n, nnz) < 2**31 else torch.int64  # int32 halves the index memory
+        arange = torch.arange(b, device=dev, dtype=idx)[:, None]
+        crow = (pattern.crow[:-1].to(dev, idx)[None] + nnz * arange).reshape(-1)
+        crow = torch.cat([crow, torch.tensor([b * nnz], device=dev, dtype=idx)])
+        col = (pattern.col.to(dev, idx)[None] + n * arange).reshape(-1)
         with warnings.catch_warnings():  # "sparse CSR support is in beta"
             warnings.simplefilter("ignore", UserWarning)
             self._csr = torch.sparse_csr_tensor(crow, col, values.reshape(-1), (b * n, b * n),
@@ -142,9 +144,9 @@ def _wnorm(r, w):
     return torch.linalg.vector_norm(r * w[..., None], dim=1)
 
 
-def cg(matvec, precond, b: torch.Tensor, weight: torch.Tensor, rtol: float = 1e-12, maxiter: int = 2000,
+def cg(matvec, precond, b: torch.Tensor, weight: torch.Tensor, rtol=1e-12, maxiter: int = 2000,
        restarts: int = 5):
-    """Preconditioned conjugate gradients on ``[B, n, K]`` right-hand sides.
+    """Preconditioned conjugate gradients on ``[B, n, K]`` right-hand sides (``rtol``: float or [K]).
 
     When the recursive residual meets ``rtol`` the true residual is recomputed; if rounding made
     them differ (badly scaled systems), CG restarts from the current iterate (iterative refinement).
@@ -165,7 +167,7 @@ def cg(matvec, precond, b: torch.Tensor, weight: torch.Tensor, rtol: float = 1e-
             alpha = (rz / (p * ap).sum(dim=1).where(rz != 0, torch.ones_like(rz)))[:, None]
             x.addcmul_(alpha, p)
             r.addcmul_(alpha, ap, value=-1.0)
-            if bool((_wnorm(r, weight) / bn <= rtol).all()):
+            if bool((_wnorm(r, weight) / bn <= 0.1 * rtol).all()):  # margin for the true residual
                 break
             z = precond(r)
             rz_new = (r * z).sum(dim=1)

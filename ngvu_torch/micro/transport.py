@@ -92,6 +92,7 @@ class OxygenTransport:
         inv = self.pattern.inverse.to(flow.device)
         self._inv_adv, self._inv_diff = inv[:e4], inv[e4:2 * e4]
         self._inv_vdiag, self._inv_tdiag = inv[2 * e4:2 * e4 + n1], inv[2 * e4 + n1:2 * e4 + n1 + n3]
+        self._adv_rows = torch.as_tensor(np.concatenate([i, j, i, j]), device=flow.device)
         self._adv_cols = torch.as_tensor(np.concatenate([i, i, j, j]), device=flow.device)
         shared_raw = np.concatenate([params.p_wall * flow.coupling.node_area, -pw, -pw,
                                      params.p_wall * flow.coupling.cell_area, tv])
@@ -122,11 +123,13 @@ class OxygenTransport:
         g = self.p.d_vessel * torch.pi * radii**2 / self.lengths
         diff = torch.cat([g, g, -g, -g], dim=1)
         lin = self._shared.expand(radii.shape[0], -1).clone().index_add_(1, self._inv_diff, diff)
-        adv_values = torch.zeros_like(lin).index_add_(1, self._inv_adv, adv)
         b = sol.boundary_flux
         c_in, _ = self.p.content(torch.full_like(b, self.p.po2_inlet))
-        return _Operators(lin, BatchedMatrix(self.pattern, lin), adv, BatchedMatrix(self.pattern, adv_values),
-                          (-b).clamp_min(0), b.clamp_min(0) * c_in)
+        return _Operators(lin, BatchedMatrix(self.pattern, lin), adv, (-b).clamp_min(0), b.clamp_min(0) * c_in)
+
+    def _advect(self, ops: "_Operators", cont: torch.Tensor) -> torch.Tensor:
+        """Upwind advection sum_e F_e at every vertex [B, n1] for contents ``cont`` [B, n1]."""
+        return torch.zeros_like(cont).index_add_(1, self._adv_rows, ops.adv_entries * cont[:, self._adv_cols])
 
     def _uptake(self, c3):
         """Michaelis-Menten uptake V m P/(P + K) per cell and its derivative."""
@@ -139,8 +142,7 @@ class OxygenTransport:
         n1 = self.n1
         cont, _ = self.p.content(c[:, :n1])
         res = (ops.lin @ c[..., None])[..., 0]
-        res[:, :n1] += ((ops.adv @ torch.cat([cont, c[:, n1:]], 1)[..., None])[:, :n1, 0]
-                        + ops.outlet * cont - ops.source)
+        res[:, :n1] += self._advect(ops, cont) + ops.outlet * cont - ops.source
         res[:, n1:] += self._uptake(c[:, n1:])[0]
         if step is not None:
             res[:, :n1] += step.mass1 * (cont - step.old_content1)
@@ -246,7 +248,6 @@ class _Operators:
     lin_values: torch.Tensor  # [B, nnz] diffusion + exchange + tissue TPFA
     lin: BatchedMatrix
     adv_entries: torch.Tensor  # [B, 4E] upwind advection entries (act on C(P))
-    adv: BatchedMatrix
     outlet: torch.Tensor  # [B, n1] |b_i| at outflow nodes
     source: torch.Tensor  # [B, n1] b_i C(P_in) at inflow nodes
 
