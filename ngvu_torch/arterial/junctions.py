@@ -18,7 +18,8 @@ scalar equation per node, so an iteration is a few element-wise operations and o
 
     dP_j = (-G_j + sum_e s_e Q'_e F_e / H'_e) / (sum_e s_e Q'_e / H'_e + q1_j),  dA_e = (dP_j - F_e) / H'_e
 
-with F_e = H_e - P_j, Q'_e = u_e - s_e c_e, H'_e = dp/dA - k_e rho u_e s_e c_e / A_e. Started from
+with F_e = H_e - P_j, Q'_e = u_e - s_e c_e (so s_e Q'_e = s_e u_e - c_e),
+H'_e = dp/dA - k_e rho u_e s_e c_e / A_e, dp/dA = G0 sqrt(A/A0) / (2 A). Started from
 the previous step's solution, two iterations converge to round-off (tested).
 """
 
@@ -28,7 +29,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .tube_law import pressure, wave_speed
+from .tube_law import wave_speed
 
 
 @dataclass
@@ -44,11 +45,11 @@ class NodeCoupling:
     c0: torch.Tensor
     rho: float
 
-    def _eval(self, w, a, p):
-        c = wave_speed(a, self.a0, self.c0)
-        u = w - 4.0 * self.sign * c
-        h = pressure(a, self.a0, self.g0) + self.kinetic * (0.5 * self.rho) * u * u
-        return c, u, h - p[:, self.node]
+    def __post_init__(self):
+        self._sign4 = 4.0 * self.sign
+        self._half_rho_k = 0.5 * self.rho * self.kinetic
+        self._rho_k_s = self.rho * self.kinetic * self.sign
+        self._half_g0 = 0.5 * self.g0
 
     def residual(self, q, p, q0, q1):
         """Mass residual G_j of the node balance ``[B, n_nodes]`` for end flows ``q``."""
@@ -59,12 +60,14 @@ class NodeCoupling:
         """Boundary areas, flows ``[B, E]`` and node pressures ``[B, n_nodes]`` from invariants ``w``."""
         s = self.sign
         for _ in range(iters):
-            c, u, f = self._eval(w, a, p)
-            q = a * u
-            dh = 0.5 * self.g0 / (a * self.a0).sqrt() - self.kinetic * self.rho * s * u * c / a
-            smh = s * (u - s * c) / dh
+            r = (a / self.a0).sqrt()  # sqrt(A/A0): p = G0 (r - 1), c = c0 sqrt(r), dp/dA = G0 r / (2A)
+            c = self.c0 * r.sqrt()
+            u = w - self._sign4 * c
+            f = self.g0 * (r - 1.0) + self._half_rho_k * u * u - p[:, self.node]
+            dh = (self._half_g0 * r - self._rho_k_s * u * c) / a
+            smh = (s * u - c) / dh
             sums = torch.zeros(p.shape[0], 3, self.n_nodes, dtype=p.dtype, device=p.device)
-            sums.index_add_(2, self.node, torch.stack([s * q, smh * f, smh], dim=1))
+            sums.index_add_(2, self.node, torch.stack([s * a * u, smh * f, smh], dim=1))
             g = sums[:, 0] + q0 + q1 * p
             dp = (sums[:, 1] - g) / (sums[:, 2] + q1)
             a = a + (dp[:, self.node] - f) / dh

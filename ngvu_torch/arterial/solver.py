@@ -157,7 +157,7 @@ class ArterialModel:
 
         def boundary(a_end, q_end):
             c = wave_speed(a_end, cp.a0, cp.c0)
-            w = q_end / a_end + cp.sign * 4.0 * c
+            w = q_end / a_end + cp._sign4 * c
             a, q, p = cp.solve(w, star[:, 0], p_node, q0, q1, self.newton_iters)
             p_new.append(p)
             return a, q
