@@ -55,12 +55,18 @@ def seed_run(seed_windows, substeps=1):
     return np.array(radius), v.status(y)
 
 
-def test_seed_radius_collapse_follows_authors(seed_windows):
+@pytest.fixture(scope="module")
+def seed_radius(seed_windows):
+    r, status = seed_run(seed_windows)
+    assert int(status[0]) == st.OK
+    return r
+
+
+def test_seed_radius_collapse_follows_authors(seed_windows, seed_radius):
     """Seed preset driven by the authors' astrocytic Ca (50-ms windows, end-of-window sampling): the
     radius follows their converged replay 4.500 -> 2.832 (0.5 s) -> 2.152 (1 s) -> 1.788 (2 s) -> 1.758 um
     (2.5 s) within 0.5 %, and within 0.5 % at every window."""
-    r, status = seed_run(seed_windows)
-    assert int(status[0]) == st.OK
+    r = seed_radius
     t = seed_windows["t_s"]
     for when, ref in ((0.5, 2.832), (1.0, 2.152), (2.0, 1.788), (2.5, 1.758)):
         k = int(np.argmin(abs(t - when)))
@@ -68,11 +74,10 @@ def test_seed_radius_collapse_follows_authors(seed_windows):
     assert np.max(abs(r / seed_windows["R_um_seed1"] - 1.0)) < 5e-3
 
 
-def test_seed_multirate_halving_dt(seed_windows):
+def test_seed_multirate_halving_dt(seed_windows, seed_radius):
     """Halving the slow step (two 25-ms steps per 50-ms exchange window) changes R(t) by < 0.5 %."""
-    r1, _ = seed_run(seed_windows, 1)
     r2, _ = seed_run(seed_windows, 2)
-    assert np.max(abs(r1 / r2 - 1.0)) < 5e-3
+    assert np.max(abs(seed_radius / r2 - 1.0)) < 5e-3
 
 
 def test_seed_nmda_pole_gives_status_not_crash():
@@ -108,8 +113,8 @@ def test_paper_rest_equals_segment_radius(shared_dir):
     v, p = block("paper")
     y = v.init_state(p, radii)
     status = torch.zeros(radii.numel(), dtype=torch.int8)
-    for _ in range(600):
-        y, status = v.advance(y, p, None, 0.1, status)
+    for _ in range(120):
+        y, status = v.advance(y, p, None, 0.5, status)
     assert bool((status == st.OK).all())
     np.testing.assert_allclose(v.observables(y)["radius"].numpy(), radii.numpy(), rtol=1e-2)
     # the calibrated wall is radius-specific: a tenfold smaller vessel than Dormanns' 20 um
