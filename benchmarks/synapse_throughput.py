@@ -53,11 +53,11 @@ def engine(batch, dt, n_steps, compile_step):
         step = splitting.compiled(step)
     t_c = time.perf_counter()
     splitting.run(step, y, p, keys, dt=dt, n_steps=2, record_every=1, observe=lambda y, p: {}, lo=lo, hi=hi,
-                  n_counts=2)
+                  n_counts=4)
     warm = time.perf_counter() - t_c
     t0 = time.perf_counter()
     y_end, _, rec, _ = splitting.run(step, y, p, keys, dt=dt, n_steps=n_steps, record_every=1,
-                                     observe=lambda y, p: {"v": y[IV, :1]}, lo=lo, hi=hi, n_counts=2)
+                                     observe=lambda y, p: {"v": y[IV, :1]}, lo=lo, hi=hi, n_counts=4)
     wall = time.perf_counter() - t0
     return batch * n_steps / wall, rec["v"][0].numpy(), float(y_end[IC, 0]), warm
 

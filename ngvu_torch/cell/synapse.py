@@ -194,7 +194,10 @@ class Synapse:
     def step(self, y, p, t, k, keys, dt: float, code, lo, hi):
         """One step from time ``t`` (ms, float64 0-d) with step counter ``k`` (int64 0-d).
 
-        Returns ``(y, code, events_glu, events_gaba)``; columns with ``code != 0`` stay frozen.
+        Returns ``(y, code, events_glu, events_gaba, ca_astro, glu_cleft)``: the release events of this
+        step and the astrocytic Ca (nM) and cleft Glu (mM) at its end, which the driver sums per
+        interval (event counts; window means for the vascular block). Columns with ``code != 0`` stay
+        frozen.
         """
         o = self.options
         P, s = self._blocks(y, p)
@@ -240,7 +243,8 @@ class Synapse:
         code = torch.where(code == 0, new_code, code)
         ok = code == 0
         y_out = torch.where(ok, y_new, y)
-        return y_out, code, events["glu"] * ok, events["gaba"] * ok
+        return (y_out, code, events["glu"] * ok, events["gaba"] * ok, y_out[self.idx["astro_ca"]],
+                y_out[self.idx["glu_cleft"]])
 
     def check_dt(self, dt: float):
         """Reject steps above the stability/accuracy limit of the explicit parts."""
@@ -362,7 +366,7 @@ class SynapseModel:
         names = [n for n in request.record if n not in EVENT_VARIABLES]
         y, code, rec, counts = splitting.run(
             step, y, p, keys, dt=dt, n_steps=n_steps, record_every=every,
-            observe=lambda y, p: observe(syn, y, p, names), lo=lo, hi=hi, n_counts=2,
+            observe=lambda y, p: observe(syn, y, p, names), lo=lo, hi=hi, n_counts=4,
             progress=request.progress, desc="synapse")
         shape = (members, request.n_units, -1)
         variables = {n: rec[n][:batch].reshape(shape) for n in names}

@@ -71,7 +71,8 @@ def run(step, y, p, keys, *, dt: float, n_steps: int, record_every: int, observe
                                      mininterval=0.5, leave=False) as bar:
         for i in range(n_steps):
             k = torch.tensor(k0 + i, dtype=torch.int64, device=device)
-            y, code, *c = step(y, p, t0 + i * dt, k, keys, code, lo, hi)
+            t = torch.tensor(t0 + i * dt, dtype=torch.float64, device=device)  # a tensor: no recompiles
+            y, code, *c = step(y, p, t, k, keys, code, lo, hi)
             acc += torch.stack(c)
             if (i + 1) % record_every == 0:
                 r = (i + 1) // record_every - 1
