@@ -2,8 +2,8 @@
 
 For batches of 1, 8 and 64 members, float64 and float32, eager and ``torch.compile``, it times
 ``--steps`` MUSCL-Hancock steps (after warm-up) at the production grid (2 cells/cm, at least one per
-vessel) and the production step of a periodic beat (CFL 0.9: the steps per beat of the first
-beat's CFL control), then reports wall seconds per simulated beat and member-beats per second,
+vessel) and the production step of a periodic beat (CFL 0.9: the steps per beat that the solver's
+CFL control chooses from the second beat on), then reports wall seconds per simulated beat and member-beats per second,
 and checks that the compiled step gives the eager result (batch 8, 200 steps).
 The baseline is the authors' C++ solver (DG p = 2, SSP-RK3, dt 1.6e-5 s): about 82 s of CPU per
 beat for one network on this machine (shared/reference/seed_macro_outputs/README.md), i.e.
@@ -35,17 +35,21 @@ BASELINE_S_PER_BEAT = 82.0  # authors' solver, CPU seconds per beat (one member)
 
 
 def steps_per_beat(model: ArterialModel) -> int:
-    """Steps of one beat under the solver's CFL control (from the steady initial state)."""
+    """Steps of the first beat under the solver's CFL control (from the steady initial state)."""
     s = model.initial_state()
     lam = float(model.max_speed(s).max()) * 1.1
     samples = 100
     return samples * int(-(-model.period * lam // (model.cfl * samples)))
 
 
-def time_steps(batch, dtype, compiled, n_steps, cells_per_cm):
+def production_steps_per_beat(cells_per_cm: float) -> int:
+    """Steps per beat of a periodic run (the second beat's CFL control, as every later beat)."""
+    return int(simulate(beats=2, tol=1e-12, cells_per_cm=cells_per_cm).steps_per_beat[0])
+
+
+def time_steps(batch, dtype, compiled, n_steps, cells_per_cm, n_beat):
     arterial = load_params(["arterial"]).values("arterial")
     model = ArterialModel(load_network(), arterial, batch, cells_per_cm=cells_per_cm, compile=compiled, dtype=dtype)
-    n_beat = steps_per_beat(model)
     s = model.initial_state()
     dt = torch.full((batch, 1), model.period / n_beat, dtype=dtype)
     t0 = time.perf_counter()
@@ -88,12 +92,13 @@ def main():
     ap.add_argument("--accuracy", action="store_true")
     args = ap.parse_args()
     rows = []
+    n_beat = production_steps_per_beat(args.cells_per_cm)
     print(f"{'batch':>5} {'dtype':>8} {'mode':>8} {'steps/beat':>10} {'ms/step':>8} {'s/beat':>8} "
           f"{'member-beats/s':>14} {'x baseline':>10}")
     for compiled in ([False] if args.no_compile else [False, True]):
         for dtype in (torch.float64, torch.float32):
             for b in args.batches:
-                r = time_steps(b, dtype, compiled, args.steps, args.cells_per_cm)
+                r = time_steps(b, dtype, compiled, args.steps, args.cells_per_cm, n_beat)
                 rows.append(r)
                 print(f"{b:>5} {r['dtype']:>8} {'compiled' if compiled else 'eager':>8} {r['steps_per_beat']:>10} "
                       f"{r['ms_per_step']:>8.3f} {r['s_per_beat']:>8.2f} {r['member_beats_per_s']:>14.3f} "

@@ -24,7 +24,7 @@ from ..params import load_params
 from ..units import dyncm2_to_mmhg, mmhg_to_dyncm2
 from .inflow import HalfSineInflow
 from .junctions import NodeCoupling
-from .network import MemberVessels, Network, load_network, member_vessels
+from .network import Network, load_network, member_vessels
 from .scheme import MusclHancock, PackedGrid
 from .steady import linear_steady_state
 from .tube_law import area, pressure, wave_speed
@@ -271,6 +271,7 @@ def run(model: ArterialModel, beats: int, tol: float, init: str = "steady", samp
         m_list, run_list = m.tolist(), running.cpu().tolist()
         n_max = max(mi * S for mi, r in zip(m_list, run_list) if r)
         uniform = all(r for r in run_list) and len(set(m_list)) == 1
+        n_own = (m * S).to(dev)
         old_flow, old_pres = flow.clone(), pres.clone()
         vol_out = torch.zeros(b, nt, dtype=dt_, device=dev)
         lam_beat = torch.zeros(b, dtype=dt_, device=dev)
@@ -295,7 +296,7 @@ def run(model: ArterialModel, beats: int, tol: float, init: str = "steady", samp
                 vol_out += dt * q_term
                 vol37 += (dt[:, 0] * q_term[:, t37]).double()
             else:
-                act = running & (torch.tensor(j, device=dev) < torch.as_tensor(m_list, device=dev) * S)
+                act = running & (j < n_own)
                 s = new.where(act, s)
                 w = dt * act.view(b, 1)
                 vol_out += w * q_term
