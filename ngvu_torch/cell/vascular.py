@@ -98,6 +98,7 @@ class Vascular:
         self._idx = {n: i for i, n in enumerate(self.param_names)}
         self._check(params)
         self.ca_n_pole = nitric_oxide.nnos_pole(params.values("nitric_oxide"))
+        self._q_cache = (None, {})
 
     # ------------------------------------------------------------------ parameters
     @staticmethod
@@ -127,7 +128,10 @@ class Vascular:
         return self.params.table(self.param_names, batch, per_member, dtype=dtype, device=device)
 
     def _q(self, p):
-        return dict(zip(self._short, p))
+        """Parameter rows by short name (cached for the table last used: the hot loop reuses one ``p``)."""
+        if self._q_cache[0] is not p:
+            self._q_cache = (p, dict(zip(self._short, p)))
+        return self._q_cache[1]
 
     def row(self, p, name: str):
         """Parameter row of dotted ``name``."""
@@ -199,9 +203,10 @@ class Vascular:
         status = torch.where(status == st.OK, self.status(y_new), status)
         return torch.where(status == st.OK, y_new, y), status
 
-    def observables(self, y) -> dict[str, torch.Tensor]:
+    def observables(self, y, p=None) -> dict[str, torch.Tensor]:
+        """Recorded quantities (see :data:`OBSERVABLES` for units); ``p`` only matters for per-member F_r_max."""
         s = SCHEMA.as_dict(y)
-        q = self._q(self.param_table(dtype=y.dtype, device=y.device))
+        q = self._q(self.param_table(dtype=y.dtype, device=y.device) if p is None else p)
         out = {k: s[k] for k in ("radius", "ca_smc", "ca_ec", "ip3_smc", "ip3_ec", "v_smc", "v_ec", "no_smc", "cgmp_smc")}
         out["f_r"] = crossbridge.active_fraction(s, q)
         out["k_perivascular"] = s["k_p"] * 1e-3
@@ -227,8 +232,9 @@ class Vascular:
         ic |= {"radius": r.expand(batch), "r0_pas": self.row(p, "wall.R0_pas")}
         y = SCHEMA.stack({k: torch.as_tensor(v, dtype=p.dtype, device=p.device).expand(batch)
                           for k, v in ic.items()}, batch, dtype=p.dtype, device=p.device)
-        if self.preset == "paper":
-            y = self._rest(y, p.expand(-1, batch), inputs)
+        if self.preset == "paper":  # the rest and its calibration are always found in float64
+            u = {k: torch.as_tensor(v, dtype=torch.float64) for k, v in (inputs or {}).items()}
+            y = self._rest(y.double(), p.double().expand(-1, batch), u).to(p.dtype)
         return y
 
     def _rest(self, y, p, inputs):
