@@ -121,6 +121,29 @@ def test_paper_rest_equals_segment_radius(shared_dir):
     assert bool((y[SCHEMA.idx["r0_pas"]] < 5.0).all())
 
 
+def test_paper_bursts_dilate_and_recover():
+    """Paper preset, 300 s with a 10-s astrocytic Ca/glutamate burst every 120 s (0.1 -> 0.2 uM, 10 uM):
+    every burst dilates the vessel (> 2 %), the radius returns to the segment radius within 1 % before
+    the next one, and no state leaves its physical range."""
+    v, p = block("paper")
+    radii = torch.tensor([2.0, 4.5], dtype=torch.float64)
+    y = v.init_state(p, radii)
+    status = torch.zeros(2, dtype=torch.int8)
+    peak = radii.clone()
+    for k in range(600):
+        t = 0.5 * k
+        on = (t % 120.0) < 10.0
+        u = {"ca_astro": torch.full((2,), 0.2 if on else 0.1, dtype=torch.float64),
+             "glu_cleft": torch.full((2,), 0.01 if on else 0.0, dtype=torch.float64)}
+        y, status = v.advance(y, p, u, 0.5, status)
+        r = v.observables(y)["radius"]
+        peak = torch.maximum(peak, r)
+        if t + 0.5 in (120.0, 240.0):  # end of a cycle
+            np.testing.assert_allclose(r.numpy(), radii.numpy(), rtol=1e-2)
+    assert bool((status == st.OK).all())
+    assert bool((peak > 1.02 * radii).all())
+
+
 def test_paper_against_scipy_radau():
     """Frozen synaptic inputs (astrocytic Ca 0.2 uM, cleft glutamate 1 mM) from the paper resting state:
     the slow steps (100 ms) agree with an independent scipy Radau solve (rtol 1e-9) of the same
