@@ -140,6 +140,21 @@ def test_vessel_only_limit_matches_network_solve(net, params, radii):
         assert np.abs(s.p_vessel[m].numpy() - p_ref).max() < 1e-8 * p_ref.max()
 
 
+def _dirichlet_faces(grid, k, axes):
+    """Boundary faces of ``axes`` with a prescribed value: (cell, face centre, 2 k |face| / h)."""
+    idx, cent = np.arange(grid.n_cells).reshape(grid.zyx), grid.centres()
+    cells, centres, trans = [], [], []
+    for d in axes:
+        for end, pos in ((0, grid.lo[d]), (grid.shape[d] - 1, grid.hi[d])):
+            c = np.take(idx, end, axis=2 - d).ravel()
+            fc = cent[c].copy()
+            fc[:, d] = pos
+            cells.append(c)
+            centres.append(fc)
+            trans.append(np.full(c.size, 2 * k * grid.face_area(d) / grid.h[d]))
+    return np.concatenate(cells), np.concatenate(centres), np.concatenate(trans)
+
+
 def test_averaging_coupling_converges_on_manufactured_straight_vessel():
     """A vessel of radius R along z at fixed p1 = P in tissue with the exact radial solution
     p3 = pR (r < R), pR - q/(2 pi K3) ln(r/R) (r > R), q = 2 pi R L_p (P - pR), prescribed on the
@@ -161,7 +176,7 @@ def test_averaging_coupling_converges_on_manufactured_straight_vessel():
         grid = Grid3D(np.array([-half, -half, 0.0]), np.array([half, half, lz]), (n, n, 2))
         w = surface_coupling(vessel, grid, 20, 40).node
         rr, cc, vv = grid.tpfa(k3)
-        cells, faces, trans = grid.boundary_faces(k3, (0, 1))
+        cells, faces, trans = _dirichlet_faces(grid, k3, (0, 1))
         w3 = np.asarray(w.sum(axis=0)).ravel()
         a = sp.csr_matrix((vv, (rr, cc)), shape=(grid.n_cells,) * 2) + sp.diags(
             np.bincount(cells, trans, minlength=grid.n_cells) + lp * w3)

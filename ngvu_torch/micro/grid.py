@@ -6,9 +6,8 @@ between face neighbours a, b along axis d is  F_ab = k |face_d| / h_d (u_a - u_b
 
     (A u)_a = sum_b k |face_d| / h_d (u_a - u_b) = V k (-Lap_h u)_a,     V = hx hy hz,
 
-is symmetric positive semi-definite; the outer boundary is closed (homogeneous Neumann) unless
-``dirichlet_axes`` names axes whose two faces hold a prescribed value (ghost value at the face,
-transmissibility 2 k |face| / h). The 1D factors of -Lap_h are returned for the separable solver.
+is symmetric positive semi-definite; the outer boundary is closed (homogeneous Neumann). The 1D
+factors of -Lap_h are returned for the separable solver.
 """
 
 from __future__ import annotations
@@ -88,26 +87,11 @@ class Grid3D:
             vals += [np.full(a.size, t), np.full(a.size, t), np.full(a.size, -t), np.full(a.size, -t)]
         return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
 
-    def boundary_faces(self, k: float, axes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Dirichlet faces on both ends of ``axes``: (cell, face centre [m], transmissibility 2 k |f| / h)."""
-        idx, cent = self._index(), self.centres()
-        cells, centres, trans = [], [], []
-        for d in axes:
-            ax = 2 - d
-            for end, pos in ((0, self.lo[d]), (self.shape[d] - 1, self.hi[d])):
-                c = np.take(idx, end, axis=ax).ravel()
-                fc = cent[c].copy()
-                fc[:, d] = pos
-                cells.append(c)
-                centres.append(fc)
-                trans.append(np.full(c.size, 2 * k * self.face_area(d) / self.h[d]))
-        return np.concatenate(cells), np.concatenate(centres), np.concatenate(trans)
-
-    def axis_operator(self, d: int, dirichlet: bool = False) -> np.ndarray:
-        """Dense 1D factor of V k (-Lap_h) along axis ``d`` (per unit k and V): tridiag/h_d^2."""
+    def axis_operator(self, d: int) -> np.ndarray:
+        """Dense 1D factor of V k (-Lap_h) along axis ``d`` (per unit k and V): tridiag/h_d^2, closed ends."""
         n, h = self.shape[d], self.h[d]
         m = 2 * np.eye(n) - np.eye(n, k=1) - np.eye(n, k=-1)
-        m[0, 0] = m[-1, -1] = 3.0 if dirichlet else 1.0
+        m[0, 0] = m[-1, -1] = 1.0
         return m / h**2
 
     def gradient_at_centres(self, field: np.ndarray) -> np.ndarray:
