@@ -211,3 +211,18 @@ def test_brain99_flow_matches_the_notes_network_check(net, solved):
     for r, ref in ((3.5, 0.88), (3.0, 0.65), (2.5, 0.45), (2.0, 0.29)):
         assert out[(r_out == r) & (comp[flow.bc.outlets] == main)] == pytest.approx(ref, abs=0.005)
     assert out[comp[flow.bc.outlets] == iso] == pytest.approx(3.45, abs=0.005)
+
+
+def test_inflow_ends_are_the_same_vessels_in_both_file_formats(shared_dir):
+    """Largest R0 per component (ties: lowest node index) picks the 4.5 um vessel (Secomb node 49)
+    and, of the two 4.0 um ends, Secomb node 4 (GreensV4's inflow end) in both formats."""
+    from ngvu_torch.micro.boundary import flow_boundary
+
+    d = shared_dir / "data" / "brain99"
+    sec, dgf = (read_network(d / f) for f in ("secomb_GreensV4_Brain_network.dat", "brain99_network.dgf"))
+    a, b = flow_boundary(sec), flow_boundary(dgf)
+    key = lambda net, bc: sorted(map(tuple, np.round(net.nodes[bc.inlet] * 1e6, 3)))  # noqa: E731
+    assert key(sec, a) == key(dgf, b)
+    assert sorted(sec.radii_um[a.inlet_segment]) == [4.0, 4.5]
+    assert sorted(np.round(sec.nodes[a.inlet] * 1e6, 1).tolist()) == [[0.0, 108.0, 87.0], [105.0, 119.0, 140.0]]
+    assert len(a.outlets) == 10 and set(a.outlet_component) == {0, 1}

@@ -132,10 +132,17 @@ def _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times) -> xr.Dataset:
         "node_position": (("node", "xyz"), net.nodes * M_TO_UM, {"units": "um"}),
         "segment_nodes": (("segment", "end"), net.edges),
         "node_component": ("node", flow.bc.components),
+        "node_role": ("node", _roles(net, flow.bc), {"long_name": "0 interior, 1 inflow, 2 outflow"}),
     }
     if times is not None:
         coords["time"] = ("time", times, {"units": "s"})
     return xr.Dataset(data, coords=coords)
+
+
+def _roles(net, bc) -> np.ndarray:
+    role = np.zeros(net.n_nodes, dtype=np.int8)
+    role[bc.inlet], role[bc.outlets] = 1, 2
+    return role
 
 
 def _plot(ds: xr.Dataset, out) -> None:
