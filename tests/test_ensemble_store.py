@@ -15,7 +15,7 @@ from ngvu_torch.ensemble.sampling import sample
 from ngvu_torch.ensemble.spec import load_spec
 from ngvu_torch.ensemble.store import EnsembleStore
 from ngvu_torch.errors import ConfigError
-from test_ensemble_support import assert_stores_identical, install_toy
+from test_ensemble_support import ToyModel, assert_stores_identical, install_toy
 
 SPEC = """
 model = "toy"
@@ -152,7 +152,7 @@ def test_crash_mid_chunk_then_resume_equals_uninterrupted(toy, monkeypatch):
 real_run_chunk = runner.run_chunk
 
 
-def test_store_of_other_spec_refused_unless_overwrite(toy, capsys):
+def test_store_of_other_spec_refused_unless_overwrite(toy, capsys, monkeypatch):
     spec, _ = _run(toy, "a")
     other = load_spec(toy / "spec.toml", out=spec.out, members=12)
     with pytest.raises(ConfigError, match="made by a different spec"):
@@ -165,6 +165,12 @@ def test_store_of_other_spec_refused_unless_overwrite(toy, capsys):
     assert main(["ensemble", str(toy / "spec.toml"), "--out", str(toy / "plain.zarr"), "--no-progress"]) == 2
     assert "is not a zarr store; use --overwrite" in capsys.readouterr().err
     assert (toy / "plain.zarr" / "data.txt").exists()
+    # the model refuses the request in the first chunk (toy: record interval not a multiple of dt)
+    bad = load_spec(toy / "spec.toml", out=str(toy / "refused.zarr"))
+    monkeypatch.setattr(ToyModel, "run", lambda *a: (_ for _ in ()).throw(ConfigError("record-dt refused")))
+    with pytest.raises(ConfigError, match="record-dt refused"):
+        run_ensemble(bad, progress=False)
+    assert not (toy / "refused.zarr").exists()
 
 
 def test_summarize_cli_prints_statistics_and_plots(toy, capsys):

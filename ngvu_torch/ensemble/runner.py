@@ -10,6 +10,7 @@ failed members (status != OK -> NaN), and writes its region, marked complete las
 from __future__ import annotations
 
 import contextlib
+import shutil
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -18,6 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..errors import ConfigError
 from ..integrate import status as st
 from ..models import RunRequest
 from .sampling import sample
@@ -118,7 +120,12 @@ def run_ensemble(spec, *, overwrite: bool = False, progress: bool = True, worker
             results = run_chunks_dask(client, spec, model, params, todo)
         else:
             results = (run_chunk(spec, model, params, i) for i in todo)
-        phases = _drain(spec, results, spec.members - sum(_size(spec.chunk(i)) for i in todo), progress)
+        try:
+            phases = _drain(spec, results, spec.members - sum(_size(spec.chunk(i)) for i in todo), progress)
+        except ConfigError:  # the model refused the request (e.g. its record grid): leave nothing behind
+            if store.created and len(store.incomplete_chunks()) == spec.n_chunks:
+                shutil.rmtree(store.path)
+            raise
     store.consolidate()
     codes = Counter(int(c) for c in store.statuses())
     counts = {STATUS_FLAGS.get(c, f"code {c}"): n for c, n in sorted(codes.items())}

@@ -62,6 +62,7 @@ class EnsembleStore:
 
     def __init__(self, path):
         self.path = Path(path)
+        self.created = False  # made by this process (prepare), not resumed
 
     # ----------------------------------------------------------------- creation / resume
     @classmethod
@@ -88,6 +89,7 @@ class EnsembleStore:
         if store.path.exists():
             shutil.rmtree(store.path)
         store._create(spec, model, *design())
+        store.created = True
         return store
 
     def _state(self) -> tuple[str, dict]:
