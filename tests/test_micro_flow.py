@@ -226,3 +226,18 @@ def test_inflow_ends_are_the_same_vessels_in_both_file_formats(shared_dir):
     assert sorted(sec.radii_um[a.inlet_segment]) == [4.0, 4.5]
     assert sorted(np.round(sec.nodes[a.inlet] * 1e6, 1).tolist()) == [[0.0, 108.0, 87.0], [105.0, 119.0, 140.0]]
     assert len(a.outlets) == 10 and set(a.outlet_component) == {0, 1}
+
+
+def test_single_component_network(params):
+    """C = 1 (no transfer columns): torch agrees with scipy, the level condition holds, mass balances."""
+    from ngvu_torch.micro.synthetic import synthetic_network
+
+    net = synthetic_network(11, through_vessel=False)
+    flow = CoupledFlow(net, Grid3D.around(net.nodes, 8), params)
+    r = torch.as_tensor(net.radii)[None] * torch.tensor([[1.0], [0.9]], dtype=torch.float64)
+    s, d = flow.solve(r), flow.solve(r, method="direct")
+    assert float((s.p_vessel - d.p_vessel).abs().max() / d.p_vessel.abs().max()) < 1e-8
+    node = _node_divergence(net, s.flow) + s.leakage - s.boundary_flux
+    assert float((node.abs().max(dim=1).values / s.inflow[:, 0]).max()) < 1e-10
+    mean = s.p_vessel @ torch.as_tensor(flow.bc.mean_weights).T / MMHG_TO_PA
+    assert float((mean - 30).abs().max()) < 0.01

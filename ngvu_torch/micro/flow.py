@@ -164,9 +164,11 @@ class CoupledFlow:
         rhs[:, : self.n1, 0] = b0
         rhs[:, :, 0] += self._osmotic
         out, comp = self.bc.outlets, self.bc.outlet_component
+        last = np.flatnonzero(comp == n_c - 1)
         for c in range(n_c - 1):
-            rhs[:, out[comp == c], c + 1] += share[:, comp == c]
-            rhs[:, out[comp == n_c - 1], c + 1] -= share[:, comp == n_c - 1]
+            mine = np.flatnonzero(comp == c)
+            rhs[:, out[mine], c + 1] += share[:, mine]
+            rhs[:, out[last], c + 1] -= share[:, last]
         return rhs, q_in
 
     # -- solves ------------------------------------------------------------------------------
