@@ -234,6 +234,10 @@ def test_bad_preset_and_inputs():
     y = v.init_state(p, [3.0])
     with pytest.raises(ConfigError, match="unknown vascular input"):
         v.rhs(y, p, {"glutamate": t_(1.0)})
+    with pytest.raises(ConfigError, match="glu_cleft has 3 values"):
+        v.step(y, p, {"glu_cleft": torch.zeros(3, dtype=torch.float64)}, 0.05)
+    with pytest.raises(ConfigError, match="dt_s"):
+        v.step(y, p, None, 0.0)
     va, pa = block("paper", **{"wall.constant_area": 1.0})
     with pytest.raises(ConfigError, match="constant_area"):
         va.init_state(pa, [3.0])

@@ -175,6 +175,12 @@ class Vascular:
         rtol = self.rtol if rtol is None else rtol
         u = self._inputs(p, inputs)
         width = y.shape[1]
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise ConfigError(f"vascular step dt_s = {dt_s!r} s; allowed: a finite step > 0 s")
+        for name, val in u.items():
+            if val.numel() not in (1, width):
+                raise ConfigError(f"vascular input {name} has {val.numel()} values for a batch of {width}; "
+                                  f"allowed: 1 or {width}")
         keep = torch.ones(len(SCHEMA), dtype=y.dtype, device=y.device)
         keep[SCHEMA.idx["radius"]] = 0.0 if clamp_radius else 1.0
 
