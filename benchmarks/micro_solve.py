@@ -33,7 +33,7 @@ import torch
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def measure(batch: int, grid_n: int, scipy_members: int, network: str | None) -> dict:
+def measure(batch: int, grid_n: int, scipy_members: int, network: str | None, device: str = "cpu") -> dict:
     from ngvu_torch.micro.flow import CoupledFlow, FlowParams
     from ngvu_torch.micro.grid import Grid3D
     from ngvu_torch.micro.network import read_network
@@ -43,9 +43,9 @@ def measure(batch: int, grid_n: int, scipy_members: int, network: str | None) ->
 
     net = read_network(network) if network else synthetic_network(0)
     ps = load_params(["micro"])
-    flow = CoupledFlow(net, Grid3D.around(net.nodes, grid_n), FlowParams.from_params(ps))
+    flow = CoupledFlow(net, Grid3D.around(net.nodes, grid_n), FlowParams.from_params(ps), device=device)
     rng = np.random.default_rng(1)
-    radii = torch.as_tensor(net.radii * rng.uniform(0.85, 1.15, (batch, net.n_segments)))
+    radii = torch.as_tensor(net.radii * rng.uniform(0.85, 1.15, (batch, net.n_segments)), device=device)
     flow.solve(radii[:1])  # warm-up
     t = time.perf_counter()
     sol = flow.solve(radii)
@@ -70,7 +70,7 @@ def measure(batch: int, grid_n: int, scipy_members: int, network: str | None) ->
         for _ in range(newton):
             spla.splu(a, permc_spec="MMD_AT_PLUS_A").solve(np.ones(ox.n))
     t_ox_scipy = (time.perf_counter() - t) / k
-    return {"batch": batch, "grid": grid_n, "unknowns": flow.n, "nnz": flow.pattern.nnz,
+    return {"batch": batch, "grid": grid_n, "device": device, "unknowns": flow.n, "nnz": flow.pattern.nnz,
             "pressure_torch_s": t_torch, "pressure_torch_per_member_s": t_torch / batch,
             "pressure_pcg_iterations": sol.iterations, "pressure_relative_residual": sol.relative_residual,
             "pressure_scipy_per_member_s": t_scipy, "pressure_speedup": t_scipy / (t_torch / batch),
@@ -90,20 +90,23 @@ def main() -> None:
     ap.add_argument("--scipy-members", type=int, default=2)
     ap.add_argument("--network", help="network file (default: synthetic seed 0)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu", help="torch device of the batched solves (scipy stays on the CPU)")
     ap.add_argument("--one", type=int, help=argparse.SUPPRESS)  # internal: measure one batch size
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.one is not None:
-        print(json.dumps(measure(args.one, args.grid, args.scipy_members, args.network)))
+        print(json.dumps(measure(args.one, args.grid, args.scipy_members, args.network, args.device)))
         return
     rows = []
     for b in args.batches:
         cmd = [sys.executable, __file__, "--one", str(b), "--grid", str(args.grid), "--threads", str(args.threads),
-               "--scipy-members", str(args.scipy_members)] + (["--network", args.network] if args.network else [])
+               "--scipy-members", str(args.scipy_members), "--device", args.device]
+        cmd += ["--network", args.network] if args.network else []
         rows.append(json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout))
     head = (f"{'batch':>5} {'p torch/m [s]':>13} {'p scipy/m [s]':>13} {'p x':>7} {'PCG it':>6} "
             f"{'O2 torch/m [s]':>14} {'O2 scipy/m [s]':>14} {'O2 x':>6} {'RSS torch [MB]':>14} {'+scipy [MB]':>11}")
-    print(f"grid {args.grid}^3, {rows[0]['unknowns']} unknowns, nnz {rows[0]['nnz']}, {args.threads} thread(s)")
+    print(f"grid {args.grid}^3, {rows[0]['unknowns']} unknowns, nnz {rows[0]['nnz']}, {args.threads} thread(s), "
+          f"torch on {args.device}")
     print(head)
     for r in rows:
         print(f"{r['batch']:>5} {r['pressure_torch_per_member_s']:>13.4f} {r['pressure_scipy_per_member_s']:>13.3f} "
