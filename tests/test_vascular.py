@@ -130,15 +130,15 @@ def test_paper_bursts_dilate_and_recover():
     y = v.init_state(p, radii)
     status = torch.zeros(2, dtype=torch.int8)
     peak = radii.clone()
-    for k in range(600):
-        t = 0.5 * k
+    for k in range(300):
+        t = 1.0 * k
         on = (t % 120.0) < 10.0
         u = {"ca_astro": torch.full((2,), 0.2 if on else 0.1, dtype=torch.float64),
              "glu_cleft": torch.full((2,), 0.01 if on else 0.0, dtype=torch.float64)}
-        y, status = v.advance(y, p, u, 0.5, status)
+        y, status = v.advance(y, p, u, 1.0, status)
         r = v.observables(y)["radius"]
         peak = torch.maximum(peak, r)
-        if t + 0.5 in (120.0, 240.0):  # end of a cycle
+        if t + 1.0 in (120.0, 240.0):  # end of a cycle
             np.testing.assert_allclose(r.numpy(), radii.numpy(), rtol=1e-2)
     assert bool((status == st.OK).all())
     assert bool((peak > 1.02 * radii).all())
