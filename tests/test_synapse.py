@@ -319,3 +319,42 @@ def test_float32_close_to_float64_on_deterministic_parts():
         a, b = r32[r].double(), r64[r]
         scale = b.abs().max()
         assert float((a - b).abs().max() / scale) < 1e-3, r
+
+
+def test_stimulus_protocols_pulse_train_rate_and_bursts():
+    from ngvu_torch.cell import stimulus
+
+    t = torch.arange(0, 2000.0, 0.02, dtype=torch.float64)
+
+    def onsets(overrides):
+        ps = load_params(SUBMODELS, "paper", overrides)
+        syn = Synapse(ps, options_for("paper"))
+        i = stimulus.current(t, Rows(syn.param_table(1), syn.pidx, "stimulus."), "glu")
+        on = (i > 0).to(torch.int8)
+        return t[1:][(on[1:] - on[:-1]) == 1].tolist() + ([0.0] if bool(on[0]) else [])
+
+    assert sorted(onsets({})) == [0.0]  # authors: one pulse every 10 s
+    rate = onsets({"stimulus.glu_period": 50.0, "stimulus.glu_width": 1.0})  # regular spiking at 20 Hz
+    assert len(rate) == 40
+    burst = onsets({"stimulus.glu_period": 1000.0, "stimulus.glu_burst_n": 5.0, "stimulus.glu_burst_isi": 10.0,
+                    "stimulus.glu_width": 2.0, "stimulus.glu_start": 100.0, "stimulus.glu_stop": 1500.0})
+    assert sorted(round(x, 6) for x in burst) == [100.0, 110.0, 120.0, 130.0, 140.0,
+                                                   1100.0, 1110.0, 1120.0, 1130.0, 1140.0]
+
+
+def test_failing_member_is_frozen_with_a_status_code_and_others_go_on():
+    from ngvu_torch.cell.synapse import SynapseModel
+    from ngvu_torch.integrate import status
+    from ngvu_torch.models import RunRequest
+
+    ps = load_params(SUBMODELS, "paper")
+    req = RunRequest(member_ids=torch.arange(3), n_units=2, duration_s=0.003, record=("v_pre_glu",),
+                     record_dt_ms=0.1, per_member={"neuron.v3": torch.tensor([90.0, 1e4, 90.0]),  # saturated SERCA
+                                                         "neuron.k3": torch.tensor([100.0, 1.0, 100.0])})
+    r = SynapseModel().run(ps, req)
+    assert r.status.tolist() == [status.OK, status.OUT_OF_RANGE, status.OK]
+    v = r.variables["v_pre_glu"]
+    assert bool(torch.isfinite(v).all())  # frozen at its last good state
+    alone = SynapseModel().run(ps, RunRequest(member_ids=torch.tensor([2]), n_units=2, duration_s=0.003,
+                                              record=("v_pre_glu",), record_dt_ms=0.1))
+    assert torch.equal(alone.variables["v_pre_glu"][0], v[2])
