@@ -81,21 +81,22 @@ def test_seed_multirate_halving_dt(seed_windows, seed_radius):
 
 
 def test_seed_nmda_pole_gives_status_not_crash():
-    """The seed's wrong-signed NMDA current lowers neuronal Ca; a caught glutamate sample (0.14 mM held
-    for the 50-ms window) drives it below 0, through the pole of the code's Adair-CaM nNOS activation:
-    that member ends with a status code and is frozen, the others go on (glutamate 1 uM only lowers Ca_n)."""
+    """The seed's wrong-signed NMDA current lowers neuronal Ca, below 0 for glutamate above ~7 uM; a caught
+    glutamate sample (0.14 mM held for the 50-ms window) drives it through the pole of the nNOS activation
+    (Ca_n ~ -0.371 uM, notes 4.3): that member ends with a status code and is frozen, the others go on."""
     v, p = block("seed")
-    assert -1e-4 < v.ca_n_pole < 0.0
-    y = v.init_state(p, torch.full((4,), 3.0, dtype=torch.float64))
-    status = torch.zeros(4, dtype=torch.int8)
-    glu = torch.tensor([0.0, 1e-3, 0.14, 50.0], dtype=torch.float64)  # mM
-    ca = torch.full((4,), 0.06, dtype=torch.float64)
+    assert -0.38 < v.ca_n_pole < -0.36
+    y = v.init_state(p, torch.full((5,), 3.0, dtype=torch.float64))
+    status = torch.zeros(5, dtype=torch.int8)
+    glu = torch.tensor([0.0, 1e-3, 0.025, 0.14, 50.0], dtype=torch.float64)  # mM
+    ca = torch.full((5,), 0.06, dtype=torch.float64)
     for _ in range(4):
         y, status = v.advance(y, p, {"ca_astro": ca, "glu_cleft": glu}, 0.05, status)
-    assert status.tolist() == [st.OK, st.OK, st.OUT_OF_RANGE, st.OUT_OF_RANGE]
+    assert status.tolist() == [st.OK, st.OK, st.OK, st.OUT_OF_RANGE, st.OUT_OF_RANGE]
     assert bool(torch.isfinite(y).all())
     ca_n = y[SCHEMA.idx["ca_n"]]
     assert 0.0 < float(ca_n[1]) < float(ca_n[0]) - 1e-3  # glutamate lowers neuronal Ca in the seed
+    assert v.ca_n_pole < float(ca_n[2]) < 0.0  # negative, short of the pole: the member goes on
     assert float(v.observables(y)["radius"][0]) < 3.0  # the healthy members kept moving
 
 

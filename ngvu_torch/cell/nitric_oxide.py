@@ -76,14 +76,18 @@ def _calmodulin(ca, q):
 
 
 def nnos_pole(q) -> float:
-    """Neuronal Ca (uM) where the nNOS activation V CaM/(K_actNOS + CaM) has its first pole below 0:
-    the largest negative real root of phi + K_actNOS phi' (-inf if none). Only a negative Ca_n (seed
+    """Neuronal Ca (uM) of the first pole below 0 of the nNOS activation V CaM/(K_actNOS + CaM)
+    = V phi/(phi + K_actNOS phi'): the largest negative real root of phi + K phi' whose residue
+    V phi/(phi + K phi')' is not negligible (-inf if none). Roots glued to a zero of phi' (near -2.8e-6 uM
+    for the coded Adair constants; residue ~1e-12) are skipped: a solver steps over them, as the authors'
+    did; the one that matters is near -0.371 uM (CaM ~ Ca_n/4 = -K_actNOS). Only a negative Ca_n (seed
     NMDA sign) can reach it; the status check flags a member that does."""
-    q1, q2, q3, q4, k = (q[n] for n in ("Q_1", "Q_2", "Q_3", "Q_4", "K_actNOS"))
-    c = [q1 * q2 * q3 * q4, q1 * q2 * q3 + 4 * k * q1 * q2 * q3 * q4, q1 * q2 + 3 * k * q1 * q2 * q3,
-         q1 + 2 * k * q1 * q2, 1.0 + k * q1]
-    roots = [r.real for r in np.roots(c) if abs(r.imag) <= 1e-9 * abs(r) and r.real < 0]
-    return max(roots) if roots else -float("inf")
+    q1, q2, q3, q4, k, v = (q[n] for n in ("Q_1", "Q_2", "Q_3", "Q_4", "K_actNOS", "V_maxNOS"))
+    phi = np.polynomial.Polynomial([1.0, q1, q1 * q2, q1 * q2 * q3, q1 * q2 * q3 * q4])
+    num = phi + k * phi.deriv()
+    poles = [r.real for r in num.roots() if abs(r.imag) <= 1e-9 * abs(r) and r.real < 0
+             and abs(v * phi(r.real) / num.deriv()(r.real)) > 1e-9 * max(v, 1e-300)]
+    return max(poles) if poles else -float("inf")
 
 
 def shear_activation(tau_w, q):
