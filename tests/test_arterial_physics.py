@@ -202,6 +202,17 @@ def test_float32_stays_within_tolerance_of_float64():
     assert float(((p32 - p64).abs().amax(-1) / p64.abs().amax(-1)).max()) < 1e-3
 
 
+def test_unconverged_node_solve_is_flagged():
+    """Without Newton iterations the node balance is not met: every member gets SOLVER_FAILURE."""
+    from ngvu_torch.arterial.solver import run
+    from ngvu_torch.integrate import status as st
+
+    arterial = load_params(["arterial"], overrides={"arterial.period": 0.3}).values("arterial")
+    model = ArterialModel(load_network(), arterial, 2, cells_per_cm=1.0, newton_iters=0)
+    r = run(model, beats=2, tol=1e-12, samples_per_beat=10)
+    assert r.status.tolist() == [st.SOLVER_FAILURE] * 2 and r.beats.tolist() == [1, 1]
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(overrides={"arterial.cfl": 1.5}), r"arterial.cfl = 1.5 1 is outside the allowed range \[0.01, 1\]"),
     (dict(cells_per_cm=0.0), "cells_per_cm = 0.0; must be > 0"),

@@ -31,6 +31,9 @@ from .tube_law import area, pressure, wave_speed
 from .windkessel import Windkessels
 
 SITES = ("inlet", "mid", "outlet")
+# largest sampled node-balance residual (relative to the member's largest end flow) before
+# SOLVER_FAILURE; converged solves sit at ~1e-10 (float64) and ~1e-4 (float32, round-off)
+NEWTON_TOL = {torch.float64: 1e-3, torch.float32: 1e-2}
 
 
 @dataclass
@@ -275,6 +278,7 @@ def run(model: ArterialModel, beats: int, tol: float, init: str = "steady", samp
         old_flow, old_pres = flow.clone(), pres.clone()
         vol_out = torch.zeros(b, nt, dtype=dt_, device=dev)
         lam_beat = torch.zeros(b, dtype=dt_, device=dev)
+        res_beat = torch.zeros(b, dtype=dt_, device=dev)
         t0 = beat * T
         for j in range(n_max):
             rec = [k for k in range(b) if run_list[k] and j % m_list[k] == 0 and j < m_list[k] * S]
@@ -291,6 +295,10 @@ def run(model: ArterialModel, beats: int, tol: float, init: str = "steady", samp
             t_half = t0 + (j + 0.5) * dt[:, 0]
             new, fl = model.step(s, t_half, dt)
             q_term = fl.q_term
+            if rec:  # node balance of this solve, relative to the member's largest end flow
+                res = model.coupling.residual(new.star[:, 1], new.p_node, fl.q0, fl.q1).abs().amax(1)
+                res = res / new.star[:, 1].abs().amax(1).clamp_min(1e-30)
+                res_beat[rec] = torch.maximum(res_beat[rec], res[rec])
             if uniform:
                 s = new
                 vol_out += dt * q_term
@@ -313,6 +321,8 @@ def run(model: ArterialModel, beats: int, tol: float, init: str = "steady", samp
         neg = (a_real.amin(1) <= 0).cpu() & was & ~bad
         status = torch.where(bad, torch.tensor(st.NONFINITE, dtype=torch.int8), status)
         status = torch.where(neg, torch.tensor(st.OUT_OF_RANGE, dtype=torch.int8), status)
+        fail = (res_beat > NEWTON_TOL.get(dt_, 1e-2)).cpu() & was & ~bad & ~neg
+        status = torch.where(fail, torch.tensor(st.SOLVER_FAILURE, dtype=torch.int8), status)
         tv = model.net.terminals.to(dev)
         r = _rel_change(torch.stack([flow[:, tv, 2], pres[:, tv, 2]], 1),
                         torch.stack([old_flow[:, tv, 2], old_pres[:, tv, 2]], 1)).cpu().double()
@@ -321,7 +331,7 @@ def run(model: ArterialModel, beats: int, tol: float, init: str = "steady", samp
         history.append(torch.where(was, r, torch.full_like(r, math.nan)))
         done = was & (rel < tol) & (n_beats >= min_beats)
         converged |= done
-        running = running & ~(done | bad | neg).to(dev)
+        running = running & ~(done | bad | neg | fail).to(dev)
         bar.set_postfix(rel_change=f"{float(rel[was].max()) if bool(was.any()) else 0:.2e}")
         if not bool(running.any()):
             break
