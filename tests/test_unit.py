@@ -1,6 +1,5 @@
 """The full 0D unit (synapse + vascular block, multirate) and ``ngvu cell``."""
 
-import pytest
 import torch
 import xarray as xr
 

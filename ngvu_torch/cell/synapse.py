@@ -24,7 +24,7 @@ import torch
 from ..errors import ConfigError
 from ..integrate import rng, status
 from ..integrate.gates import exp_step
-from ..state import Rows, StateSchema, Var, prefixed
+from ..state import Rows, StateSchema, prefixed
 from . import astrocyte, gliotransmission, neuron, postsynaptic, release, stimulus
 
 SUBMODELS = ("neuron", "release", "postsynaptic", "astrocyte", "gliotransmission", "stimulus")
@@ -36,7 +36,6 @@ SCHEMA = StateSchema(
     + prefixed("astro_", astrocyte.STATES + gliotransmission.STATES)
     + prefixed("post_", postsynaptic.STATES)
 )
-DISCRETE = tuple(f"{n}_{s}" for n in ("glu", "gaba") for s in ("x1", "x2", "t_since"))
 
 
 @dataclass(frozen=True)
@@ -122,7 +121,6 @@ class Synapse:
         self.param_names = tuple(k for k in params if k.split(".", 1)[0] in SUBMODELS)
         self.pidx = {n: i for i, n in enumerate(self.param_names)}
         self.idx = SCHEMA.idx
-        self._continuous = torch.tensor([n not in DISCRETE for n in SCHEMA.names])
 
     # ---- setup -------------------------------------------------------------------------------
     def param_table(self, batch: int, per_batch=None, dtype=torch.float64, device="cpu") -> torch.Tensor:
