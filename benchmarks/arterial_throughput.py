@@ -1,7 +1,7 @@
 """Benchmark: batched 1D-0D arterial network (37 vessels) throughput on this CPU.
 
 For batches of 1, 8 and 64 members, float64 and float32, eager and ``torch.compile``, it times
-``--steps`` MUSCL-Hancock steps (after warm-up) at the production grid (2 cells/cm, at least one per
+``--steps`` MUSCL-Hancock steps (after warm-up) at the production grid (1 cell/cm, at least one per
 vessel) and the production step of a periodic beat (CFL 0.9: the steps per beat that the solver's
 CFL control chooses from the second beat on), then reports wall seconds per simulated beat and member-beats per second,
 and checks that the compiled step gives the eager result (batch 8, 200 steps).
@@ -87,7 +87,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 64])
     ap.add_argument("--steps", type=int, default=300)
-    ap.add_argument("--cells-per-cm", type=float, default=2.0)
+    ap.add_argument("--cells-per-cm", type=float, default=1.0)
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--accuracy", action="store_true")
     args = ap.parse_args()

@@ -22,8 +22,8 @@ ARTERIAL = load_params(["arterial"]).values("arterial")
 
 @pytest.fixture(scope="module")
 def periodic():
-    """Calibrated outlets, default grid (2 cells/cm), run to beat-to-beat change < 1e-3."""
-    return simulate(beats=20, tol=1e-3, cells_per_cm=2.0)
+    """Calibrated outlets, default grid (1 cell/cm, at least one per vessel), to change < 1e-3."""
+    return simulate(beats=20, tol=1e-3)
 
 
 @pytest.fixture(scope="module")

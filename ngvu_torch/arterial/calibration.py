@@ -54,7 +54,7 @@ def one_d_compliance(net: Network, arterial: dict) -> float:
 
 
 def calibrate_windkessels(network: Network | str | None = None, overrides=None, groups=None,
-                          cells_per_cm: float = 2.0) -> Calibration:
+                          cells_per_cm: float = 1.0) -> Calibration:
     """Run the calibration on ``network`` (default: the packaged 37-vessel table)."""
     from .solver import ArterialModel, run
 

@@ -69,7 +69,7 @@ class ArterialModel:
     with ``torch.compile`` (a one-off compilation of about a minute; several times faster per step).
     """
 
-    def __init__(self, net: Network, arterial: dict, members: int = 1, factors=None, cells_per_cm: float = 2.0,
+    def __init__(self, net: Network, arterial: dict, members: int = 1, factors=None, cells_per_cm: float = 1.0,
                  inflow=None, outlets: str = "rcr", newton_iters: int = 2, min_cells: int = 1, compile: bool = False,
                  dtype=torch.float64, device="cpu"):
         if not (0.0 < arterial["cfl"] <= 1.0):
@@ -100,7 +100,6 @@ class ArterialModel:
             a0=both(mv.a0), g0=both(mv.g0), c0=both(mv.c0), rho=mv.rho)
         self.term_end = (nv + net.terminals).to(device)
         self.term_node = net.outlet_node[net.terminals].to(device)
-        self.inflow_end = int((net.inlet_node == net.inflow_node).nonzero()[0])
         pv = mmhg_to_dyncm2(arterial["p_venous"]) if outlets == "rcr" else 0.0
         self.p_venous = pv
         pv_t = torch.full((members, 1), pv, dtype=dtype, device=device)
@@ -221,7 +220,7 @@ def _rel_change(new, old):
 
 
 def simulate(network: Network | str | None = None, *, members: int = 1, overrides=None, factors=None,
-             beats: int = 30, tol: float = 1e-3, cells_per_cm: float = 2.0, init: str = "steady",
+             beats: int = 30, tol: float = 1e-3, cells_per_cm: float = 1.0, init: str = "steady",
              inflow=None, windkessel: str = "calibrated", outlets: str = "rcr", samples_per_beat: int = 100,
              min_beats: int = 2, compile: bool = False, dtype=torch.float64, device="cpu",
              progress: bool = False) -> ArterialResult:

@@ -30,7 +30,7 @@ def add_arguments(p) -> None:
     p.add_argument("--beats", type=int, default=30, metavar="MAX", help="largest number of beats (default 30)")
     p.add_argument("--tol", type=float, default=1e-3, help="beat-to-beat relative change of p and Q at all outlets "
                                                           "that counts as periodic (default 1e-3)")
-    p.add_argument("--cells-per-cm", type=float, default=2.0, metavar="N", help="cells per cm (default 2; at least "
+    p.add_argument("--cells-per-cm", type=float, default=1.0, metavar="N", help="cells per cm (default 1; at least "
                                                                                  "one cell per vessel)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="parameter override, e.g. arterial.qmax=400 (see params/arterial.toml)")
