@@ -190,7 +190,7 @@ def test_float32_stays_within_tolerance_of_float64():
     """Throughput dtype, two short beats: float32 flows at every site within 2e-3 of the float64 beat
     range (measured 1.1e-3, small cerebral vessels, where neighbouring cells' areas differ by ~1e-5
     relative), pressures within 1e-3 of their level (measured: a uniform 0.05 mmHg, 5e-4); at
-    periodicity Q0 agrees to 1.3e-4 (benchmark --accuracy)."""
+    periodicity Q0 agrees to 1.4e-4 (benchmark --accuracy)."""
     kw = dict(beats=2, tol=1e-12, overrides={"arterial.period": 0.3, "arterial.systole_fraction": 0.5},
               samples_per_beat=20)
     r64, r32 = simulate(dtype=torch.float64, **kw), simulate(dtype=torch.float32, **kw)
