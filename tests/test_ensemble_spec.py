@@ -140,5 +140,6 @@ def test_shipped_specs_validate(path, tmp_path):
     assert s.members >= 8 and s.qois
     if path.name == "sobol_unit.toml":
         assert (s.sampler, len(s.params), s.members) == ("saltelli", 6, 64 * (2 * 6 + 2))
+        assert load_spec(path, out=str(tmp_path / "o.zarr"), members=128 * 14).members == 1792
     if path.name == "paper_noise.toml":
         assert (s.params, s.preset, s.duration_s) == ((), "paper", 60.0)

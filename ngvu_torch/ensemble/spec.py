@@ -289,7 +289,10 @@ def load_spec(path, *, members: int | None = None, chunk_size: int | None = None
         if any(p.per == "unit" for p in pspecs):
             raise ConfigError(f"{sw}: method = 'saltelli' takes per-member parameters only (per = 'unit' found)")
 
-    members = members if members is not None else _get(doc, "members", int, w)
+    if members is not None:  # --members replaces both members and sampler.base_samples
+        base = None
+    else:
+        members = _get(doc, "members", int, w)
     members = _members(method, members, base, len(pspecs), second_order, w)
     chunk_size = chunk_size if chunk_size is not None else _get(doc, "chunk_size", int, w, min(members, 256))
     chunk_size = _positive(chunk_size, "chunk_size", w, integer=True)
