@@ -43,7 +43,6 @@ class RunResult:
     time_s: torch.Tensor
     variables: dict[str, torch.Tensor]
     status: torch.Tensor
-    release_counts: dict[str, torch.Tensor] = field(default_factory=dict)
 
 
 class BatchModel(Protocol):

@@ -105,6 +105,9 @@ class ParamSet(Mapping[str, Param]):
         except KeyError:
             raise ConfigError(self._unknown(name, "parameter")) from None
 
+    def __contains__(self, name) -> bool:
+        return name in self._p
+
     def __iter__(self):
         return iter(self._p)
 
