@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import xarray as xr
@@ -40,5 +41,7 @@ def write_dataset(ds: xr.Dataset, path, config: dict | None = None) -> Path:
         ds.attrs["config"] = json.dumps(config, sort_keys=True, default=str)
     if p.exists():
         shutil.rmtree(p)
-    ds.to_zarr(p, mode="w", zarr_format=3, consolidated=True)
+    with warnings.catch_warnings():  # consolidated metadata: a zarr-python extension that xarray reads fast
+        warnings.filterwarnings("ignore", message="Consolidated metadata is currently not part")
+        ds.to_zarr(p, mode="w", zarr_format=3, consolidated=True)
     return p
