@@ -1,5 +1,6 @@
 """The full 0D unit (synapse + vascular block, multirate) and ``ngvu cell``."""
 
+import pytest
 import torch
 import xarray as xr
 
@@ -52,3 +53,35 @@ def test_cell_network_gives_one_unit_per_segment(tmp_path, shared_dir):
     assert ds.sizes["unit"] == 50 and ds.sizes["time"] == 2
     assert ds.radius.isel(time=0).min() > 0
     assert len(read_network(path).radii_um) == 50
+
+
+@pytest.mark.parametrize("preset, dt", [("paper", 0.02), ("seed", 0.05)])
+def test_vascular_block_sees_window_means_paper_or_end_samples_seed(monkeypatch, preset, dt):
+    """paper: the vascular step gets the mean cleft Glu and astrocytic Ca over its 50-ms window (every
+    synapse step counts, no aliasing of 1-ms transients); seed: the value at the window end."""
+    from ngvu_torch.cell import synapse as syn_mod
+    from ngvu_torch.cell.vascular import Vascular
+
+    over = {"release.a3_glu": 2e3 if preset == "paper" else 1e4}  # frequent releases
+    seen = []
+    advance = Vascular.advance
+
+    def spy(self, y, p, inputs, dt_s, status):
+        seen.append((inputs["glu_cleft"].clone(), inputs["ca_astro"].clone()))
+        return advance(self, y, p, inputs, dt_s, status)
+
+    monkeypatch.setattr(Vascular, "advance", spy)
+    req = dict(member_ids=torch.arange(1), n_units=1, duration_s=0.1, seed=3, dt_ms=dt)
+    UnitModel().run(load_params(SUBMODELS, preset, over), RunRequest(record=("radius",), record_dt_ms=50.0, **req))
+    fine = syn_mod.SynapseModel().run(load_params(syn_mod.SUBMODELS, preset, over),
+                                      RunRequest(record=("glu_cleft", "ca_astro"), record_dt_ms=dt, **req))
+    glu = fine.variables["glu_cleft"][0, 0].reshape(2, -1)
+    ca = fine.variables["ca_astro"][0, 0].reshape(2, -1)
+    got_glu = torch.stack([s[0][0] for s in seen])
+    got_ca = torch.stack([s[1][0] for s in seen])
+    if preset == "paper":
+        assert torch.allclose(got_glu, glu.mean(dim=1), rtol=1e-10, atol=0)
+        assert torch.allclose(got_ca, ca.mean(dim=1), rtol=1e-10, atol=0)
+        assert float(glu.mean()) > 0  # releases happened
+    else:
+        assert torch.equal(got_glu, glu[:, -1]) and torch.equal(got_ca, ca[:, -1])
