@@ -143,10 +143,10 @@ class Synapse:
         return postsynaptic.currents(s("post_"), P("postsynaptic"), s("glu_").v, s("gaba_").m,
                                      self.options.postsynaptic == "seed_coded")
 
-    def membrane_inputs(self, t, y, p) -> dict:
+    @staticmethod
+    def _membrane_inputs(t, P, s, y) -> dict:
         """Per bouton ``(I_app, extra_g, extra_ge)``: stimulus (uA/cm^2) and the authors' receptor
         back-coupling into the Glu bouton (+g (V - E) as coded; zero in the paper preset)."""
-        P, s = self._blocks(y, p)
         Pn, post, glu = P("neuron"), s("post_"), s("glu_")
         t64 = torch.as_tensor(t, dtype=torch.float64, device=y.device)
         block = postsynaptic.mg_block(glu.v, P("postsynaptic").mg, True)
@@ -155,13 +155,16 @@ class Synapse:
         return {"glu": (stimulus.current(t64, P("stimulus"), "glu").to(y.dtype), extra_g, extra_ge),
                 "gaba": (stimulus.current(t64, P("stimulus"), "gaba").to(y.dtype), None, None)}
 
-    def drift(self, t, y, p, f_r_glu=None, f_r_gaba=None, membrane_in=None):
-        """``(A, B)`` ``[n_state, batch]`` with ``dy/dt = A - B y`` (zero rows for discrete states)."""
-        P, s = self._blocks(y, p)
+    def drift(self, t, y, p, f_r_glu=None, f_r_gaba=None, blocks=None, membrane_in=None):
+        """``(A, B)`` ``[n_state, batch]`` with ``dy/dt = A - B y`` (zero rows for discrete states).
+
+        ``blocks``/``membrane_in``: the step's named rows and membrane inputs, computed once per step.
+        """
+        P, s = blocks or self._blocks(y, p)
         o = self.options
         Pn, Pr, Ps, Pa, Pg = P("neuron"), P("release"), P("postsynaptic"), P("astrocyte"), P("gliotransmission")
         glu, gaba, astro, post = s("glu_"), s("gaba_"), s("astro_"), s("post_")
-        membrane_in = membrane_in or self.membrane_inputs(t, y, p)
+        membrane_in = membrane_in or self._membrane_inputs(t, P, s, y)
         zero = torch.zeros_like(glu.v)
         if o.bouton_ip3_drive == "cleft":  # authors: own cleft Glu (Glu bouton only), cleft GABA in both
             drives = {"glu": (glu.cleft, gaba.cleft), "gaba": (zero, gaba.cleft)}
@@ -214,8 +217,8 @@ class Synapse:
                 t_since = torch.clamp(st.t_since + dt, max=1e6)
             new_rows.update({f"{tr}_x1": x1, f"{tr}_x2": x2, f"{tr}_t_since": t_since})
             f_r[tr], jumps[tr], events[tr] = f, jump, (n > 0).to(y.dtype)
-        membrane_in = self.membrane_inputs(t, y, p)
-        a, b = self.drift(t, y, p, f_r["glu"], f_r["gaba"], membrane_in)
+        membrane_in = self._membrane_inputs(t, P, s, y)
+        a, b = self.drift(t, y, p, f_r["glu"], f_r["gaba"], (P, s), membrane_in)
         y_new = exp_step(y, a, b, dt)
         rows = list(y_new.unbind(0))
         # Rush-Larsen ordering: the membranes step with the gates already advanced (gates first).

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import torch
 
+from ..cell.synapse import options_for
 from ..cell.unit import SUBMODELS, VARIABLES, UnitModel
 from ..cell.vascular import OBSERVABLES
 from ..errors import ConfigError
@@ -69,7 +70,7 @@ def run(args) -> int:
     radii = _radii(args)
     params = load_params(SUBMODELS, args.preset, args.set)
     record = tuple(OBSERVABLES) if args.preset.startswith("dormanns") else tuple(VARIABLES)
-    dt = args.dt or (0.01 if args.preset == "seed" else 0.02)
+    dt = args.dt or options_for(args.preset).default_dt_ms
     request = RunRequest(member_ids=torch.arange(1), n_units=args.units, duration_s=args.duration, record=record,
                          record_dt_ms=args.record_dt, seed=args.seed, dt_ms=dt, device=device, dtype=dtype,
                          progress=not args.no_progress, inputs={"radius_um": radii})
