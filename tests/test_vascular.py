@@ -205,6 +205,37 @@ def test_paper_multirate_halving_dt():
     assert np.max(abs(out[0] / out[1] - 1.0)) < 5e-3
 
 
+def test_paper_sr_uptake_is_limited_by_smc_ca():
+    """Paper SR uptake driven by the astrocytic Ca (arXiv:2504.02540 Sec. 3.4): equal to the text's
+    B c^2/(c_b^2 + c^2) while the astrocytic Ca is at or below the SMC Ca, first order in the SMC Ca
+    (-> 0 as Ca_i -> 0) above it; a held astrocytic Ca of 0.8 uM (the text's flux alone drives SMC Ca
+    negative within 15 s) keeps every state in range over 30 s."""
+    from ngvu_torch.cell import smc_ec
+
+    v, p = block("paper")
+    y = v.init_state(p, [3.0]).repeat(1, 5)
+    q = v._q(p)
+    ca = torch.tensor([1e-6, 0.05, 0.2, 0.5, 1.0], dtype=torch.float64)
+    ca_astro = torch.full((5,), 0.5, dtype=torch.float64)
+    s = {n: y[SCHEMA.idx[n]] for n in SCHEMA.names} | {"ca_smc": ca, "s_smc": torch.zeros(5, dtype=torch.float64)}
+    d, _ = smc_ec.rates(s, q, s["k_p"], torch.full((5,), 30.0, dtype=torch.float64), ca_astro, torch.zeros(5))
+    j_up = d["s_smc"]  # empty SR: no CICR, no leak
+    b, c_b = float(q["B_i"].reshape(-1)[0]), float(q["c_b_i"].reshape(-1)[0])
+    text = b * 0.5**2 / (c_b**2 + 0.5**2)
+    np.testing.assert_allclose(j_up.numpy(), text * np.minimum(1.0, ca.numpy() / 0.5), rtol=1e-12)
+    assert float(j_up[0]) < 1e-5 * text
+
+    radii = torch.tensor([2.0, 4.5], dtype=torch.float64)
+    y = v.init_state(p, radii)
+    status = torch.zeros(2, dtype=torch.int8)
+    u = {"ca_astro": torch.full((2,), 0.8, dtype=torch.float64), "glu_cleft": torch.zeros(2, dtype=torch.float64)}
+    low = math.inf
+    for _ in range(30):
+        y, status = v.advance(y, p, u, 1.0, status)
+        low = min(low, float(y[SCHEMA.idx["ca_smc"]].min()))
+    assert bool((status == st.OK).all()) and low > 0.05
+
+
 # ---------------------------------------------------------------------------------------- checks
 def test_observables_units_and_conservation():
     v, p = block("dormanns2016")
