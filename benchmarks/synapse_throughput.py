@@ -1,7 +1,8 @@
 """Synapse throughput: unit-steps per second of this engine (eager and compiled splitting step),
 torchdiffeq rk4 on the same equations in a [batch, n_state] layout, and a scipy solve_ivp loop over
 units, each with its accuracy against a float64 reference (the deterministic synapse, events and
-noise off, one 4-ms stimulus pulse, 10 ms simulated).
+noise off, one 4-ms stimulus pulse, 10 ms simulated). The engine is timed over the window as one
+record interval (how the unit runs it: one interval per 50-ms exchange window).
 
     python benchmarks/synapse_throughput.py [--batches 1 64 1024 16384] [--steps 200] [--out FILE.json]
 
@@ -53,9 +54,12 @@ def engine(batch, dt, n_steps, compile_step):
     splitting.run(stepper, y, p, keys, n_steps=2, record_every=1, observe=lambda y, p: {}, lo=lo, hi=hi,
                   n_counts=4)
     warm = time.perf_counter() - t_c
-    t0 = time.perf_counter()
+    # accuracy from a run that records every step; throughput from the same steps as one interval
     y_end, _, rec, _ = splitting.run(stepper, y, p, keys, n_steps=n_steps, record_every=1,
                                      observe=lambda y, p: {"v": y[IV, :1]}, lo=lo, hi=hi, n_counts=4)
+    t0 = time.perf_counter()
+    splitting.run(stepper, y, p, keys, n_steps=n_steps, record_every=n_steps, observe=lambda y, p: {},
+                  lo=lo, hi=hi, n_counts=4)
     wall = time.perf_counter() - t0
     return batch * n_steps / wall, rec["v"][0].numpy(), float(y_end[IC, 0]), warm
 

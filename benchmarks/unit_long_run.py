@@ -3,10 +3,11 @@
 The engine checks every synapse state against its schema range after each step and every vascular
 state (plus the nNOS pole) after each exchange window; a member that leaves a range is frozen with a
 status code. This script runs ``--units`` units (brain99-like radii 2-4.5 um) for ``--duration``
-seconds with the default stimulus, prints the final status per unit, the min/max of every recorded
+seconds with the default stimulus (50 units cost about the same wall time as 4: the step is
+overhead-bound at small batch), prints the final status per unit, the min/max of every recorded
 variable over the run, the time and the throughput, and writes them as JSON.
 
-    python benchmarks/unit_long_run.py [--duration 600] [--units 4] [--preset paper] [--out FILE.json]
+    python benchmarks/unit_long_run.py [--duration 600] [--units 50] [--preset paper] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from ngvu_torch.params import load_params
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=600.0, help="simulated seconds")
-    ap.add_argument("--units", type=int, default=4)
+    ap.add_argument("--units", type=int, default=50)
     ap.add_argument("--preset", default="paper", choices=("paper", "seed"))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="benchmarks/results/unit_long_run.json")

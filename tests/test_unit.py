@@ -58,7 +58,8 @@ def test_cell_network_gives_one_unit_per_segment(tmp_path, shared_dir):
 @pytest.mark.parametrize("preset, dt", [("paper", 0.02), ("seed", 0.05)])
 def test_vascular_block_sees_window_means_paper_or_end_samples_seed(monkeypatch, preset, dt):
     """paper: the vascular step gets the mean cleft Glu and astrocytic Ca over its 50-ms window (every
-    synapse step counts, no aliasing of 1-ms transients); seed: the value at the window end."""
+    synapse step counts, no aliasing of 1-ms transients); seed: the value at the window end. The unit
+    records the release events of each window (same random streams as the synapse alone)."""
     from ngvu_torch.cell import synapse as syn_mod
     from ngvu_torch.cell.vascular import Vascular
 
@@ -72,9 +73,13 @@ def test_vascular_block_sees_window_means_paper_or_end_samples_seed(monkeypatch,
 
     monkeypatch.setattr(Vascular, "advance", spy)
     req = dict(member_ids=torch.arange(1), n_units=1, duration_s=0.1, seed=3, dt_ms=dt)
-    UnitModel().run(load_params(SUBMODELS, preset, over), RunRequest(record=("radius",), record_dt_ms=50.0, **req))
+    unit = UnitModel().run(load_params(SUBMODELS, preset, over),
+                           RunRequest(record=("radius", "release_events_glu"), record_dt_ms=50.0, **req))
     fine = syn_mod.SynapseModel().run(load_params(syn_mod.SUBMODELS, preset, over),
-                                      RunRequest(record=("glu_cleft", "ca_astro"), record_dt_ms=dt, **req))
+                                      RunRequest(record=("glu_cleft", "ca_astro", "release_events_glu"),
+                                                 record_dt_ms=dt, **req))
+    events = fine.variables["release_events_glu"][0, 0].reshape(2, -1).sum(dim=1)
+    assert float(events.sum()) > 0 and torch.equal(unit.variables["release_events_glu"][0, 0], events)
     glu = fine.variables["glu_cleft"][0, 0].reshape(2, -1)
     ca = fine.variables["ca_astro"][0, 0].reshape(2, -1)
     got_glu = torch.stack([s[0][0] for s in seen])
