@@ -5,7 +5,8 @@ state (plus the nNOS pole) after each exchange window; a member that leaves a ra
 status code. This script runs ``--units`` units (brain99-like radii 2-4.5 um) for ``--duration``
 seconds with the default stimulus (50 units cost about the same wall time as 4: the step is
 overhead-bound at small batch), prints the final status per unit, the min/max of every recorded
-variable over the run, the time and the throughput, and writes them as JSON.
+variable over the run, the time and the throughput, and writes them as JSON, with the radius and Ca
+traces as PNGs next to it (``ngvu cell --plot``).
 
     python benchmarks/unit_long_run.py [--duration 600] [--units 50] [--preset paper] [--out FILE.json]
 """
@@ -21,6 +22,8 @@ import numpy as np
 import torch
 
 from ngvu_torch.cell.unit import SUBMODELS, VARIABLES, UnitModel
+from ngvu_torch.commands.cell import plot
+from ngvu_torch.commands.synapse import to_dataset
 from ngvu_torch.integrate import status as st
 from ngvu_torch.models import RunRequest
 from ngvu_torch.params import load_params
@@ -50,10 +53,18 @@ def main():
         ranges[name] = {"min": float(np.nanmin(a)), "max": float(np.nanmax(a)), "unit": VARIABLES[name][0],
                         "finite": bool(np.isfinite(a).all())}
         print(f"  {name:<20} {ranges[name]['min']:>12.5g} .. {ranges[name]['max']:<12.5g} {VARIABLES[name][0]}")
+    for name in ("release_events_glu", "release_events_gaba"):
+        ranges[name]["total"] = float(r.variables[name].sum())
+        print(f"  {name} over the run: {ranges[name]['total']:.0f} (all units)")
     radius = r.variables["radius"][0].double().numpy()
+    rel = radius / radii.numpy()[:, None]
+    print(f"radius / segment radius over the run: {rel.min():.3f} .. {rel.max():.3f}, mean {rel.mean():.4f}")
+    ranges["radius_relative"] = {"min": float(rel.min()), "max": float(rel.max()), "mean": float(rel.mean())}
     print("radius per unit: first/last/min/max (um): "
           + "; ".join(f"{x[0]:.3f}/{x[-1]:.3f}/{x.min():.3f}/{x.max():.3f}" for x in radius))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    pngs = plot(to_dataset(r, VARIABLES, load_params(SUBMODELS, args.preset), {"model": "unit"}), Path(args.out))
+    print("plots: " + ", ".join(str(p) for p in pngs))
     Path(args.out).write_text(json.dumps({"preset": args.preset, "duration_s": args.duration, "units": args.units,
                                           "wall_s": wall, "status": status, "ranges": ranges,
                                           "torch": torch.__version__}, indent=1))
