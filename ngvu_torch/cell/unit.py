@@ -138,10 +138,10 @@ class UnitModel:
                 if not vascular_only:
                     obs |= syn_mod.observe(syn, ys, ps, names)
                     for j, n in enumerate(syn_mod.EVENT_VARIABLES):
-                        obs[n] = events[j]
+                        obs[n] = events[j].clone()
+                    events.zero_()
                 for n in request.record:
                     rec[n][:, r] = obs[n][:batch]
-                events.zero_()  # after the copy: obs holds views of it
             bar.update(1)
         bar.close()
         shape = (members, n_units, -1)
