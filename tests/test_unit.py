@@ -1,5 +1,7 @@
 """The full 0D unit (synapse + vascular block, multirate) and ``ngvu cell``."""
 
+import os
+
 import pytest
 import torch
 import xarray as xr
@@ -181,3 +183,26 @@ def test_paper_spike_train_dilates_and_the_dilation_passes():
     assert gain[peak] > 0.03, gain[peak]
     after = (t > t[peak]) & (t <= 11.0 + 1e-9)
     assert gain[after].min() < 0.01
+
+
+LONG_T_END = 600.0  # s
+
+
+@pytest.mark.skipif(os.environ.get("NGVU_LONG") != "1",
+                    reason="600 s of the paper unit take ~45 min of one core, beyond the 15-min CI budget; "
+                           "run with NGVU_LONG=1 (benchmarks/unit_long_run.py prints the full range table)")
+def test_paper_unit_keeps_every_state_in_range_for_600_s():
+    """Paper preset, 50 units (radii 2-4.5 um), seed 0, default stimulus, LONG_T_END s: every synapse state after
+    each step and every vascular state after each window stays in its physical range (status OK); the
+    radius stays within 0.5-1.5 of the segment radius (the vasomotion of the oscillating paper astrocyte
+    spans 0.79-1.13 in this run: benchmarks/unit_long_run.py runs the same members, docs/unit.md)."""
+    from ngvu_torch.integrate import status as st
+
+    radii = torch.linspace(2.0, 4.5, 50, dtype=torch.float64)
+    req = RunRequest(member_ids=torch.arange(1), n_units=50, duration_s=LONG_T_END, record=("radius",),
+                     record_dt_ms=1000.0, inputs={"radius_um": radii})
+    r = UnitModel().run(load_params(SUBMODELS, "paper"), req, compile=True)
+    assert int(r.status[0]) == st.OK
+    ratio = r.variables["radius"][0].numpy() / radii.numpy()[:, None]
+    assert r.time_s[-1] == pytest.approx(LONG_T_END)
+    assert 0.5 < ratio.min() and ratio.max() < 1.5
