@@ -4,7 +4,7 @@ units, each with its accuracy against a float64 reference (the deterministic syn
 noise off, one 4-ms stimulus pulse, 10 ms simulated). The engine is timed over the window as one
 record interval (how the unit runs it: one interval per 50-ms exchange window).
 
-    python benchmarks/synapse_throughput.py [--batches 1 64 1024 16384] [--steps 200] [--out FILE.json]
+    python benchmarks/synapse_throughput.py [--batches 1 64 1024 16384] [--dt 0.02] [--t-end 10] [--out FILE.json]
 
 Accuracy: max |V - V_ref| (mV) of the Glu bouton over the window and the relative error of the
 bouton Ca at its end, against torchdiffeq dopri5 (rtol 1e-10) on the same right-hand side.

@@ -42,7 +42,8 @@ def main():
                      record=tuple(VARIABLES), record_dt_ms=1000.0, seed=args.seed, inputs={"radius_um": radii},
                      progress=True)
     t0 = time.perf_counter()
-    r = UnitModel().run(load_params(SUBMODELS, args.preset), req, compile=True)
+    params = load_params(SUBMODELS, args.preset)
+    r = UnitModel().run(params, req, compile=True)
     wall = time.perf_counter() - t0
     status = [st.NAMES[int(c)] for c in r.status]
     print(f"{args.preset}: {args.units} units x {args.duration:g} s in {wall:.0f} s wall "
@@ -63,7 +64,7 @@ def main():
     print("radius per unit: first/last/min/max (um): "
           + "; ".join(f"{x[0]:.3f}/{x[-1]:.3f}/{x.min():.3f}/{x.max():.3f}" for x in radius))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    pngs = plot(to_dataset(r, VARIABLES, load_params(SUBMODELS, args.preset), {"model": "unit"}), Path(args.out))
+    pngs = plot(to_dataset(r, VARIABLES, params, {"model": "unit"}), Path(args.out))
     print("plots: " + ", ".join(str(p) for p in pngs))
     Path(args.out).write_text(json.dumps({"preset": args.preset, "duration_s": args.duration, "units": args.units,
                                           "wall_s": wall, "status": status, "ranges": ranges,

@@ -204,5 +204,5 @@ def test_paper_unit_keeps_every_state_in_range_for_600_s():
     r = UnitModel().run(load_params(SUBMODELS, "paper"), req, compile=True)
     assert int(r.status[0]) == st.OK
     ratio = r.variables["radius"][0].numpy() / radii.numpy()[:, None]
-    assert r.time_s[-1] == pytest.approx(LONG_T_END)
+    assert float(r.time_s[-1]) == pytest.approx(LONG_T_END)
     assert 0.5 < ratio.min() and ratio.max() < 1.5

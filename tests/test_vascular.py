@@ -208,8 +208,8 @@ def test_paper_multirate_halving_dt():
 def test_paper_sr_uptake_is_limited_by_smc_ca():
     """Paper SR uptake driven by the astrocytic Ca (arXiv:2504.02540 Sec. 3.4): equal to the text's
     B c^2/(c_b^2 + c^2) while the astrocytic Ca is at or below the SMC Ca, first order in the SMC Ca
-    (-> 0 as Ca_i -> 0) above it; a held astrocytic Ca of 0.8 uM (the text's flux alone drives SMC Ca
-    negative within 15 s) keeps every state in range over 30 s."""
+    (-> 0 as Ca_i -> 0) above it; a held astrocytic Ca of 0.8 uM keeps every state in range over 30 s
+    (with the text's flux alone the same run drives SMC Ca out of its range)."""
     from ngvu_torch.cell import smc_ec
 
     v, p = block("paper")
@@ -218,7 +218,8 @@ def test_paper_sr_uptake_is_limited_by_smc_ca():
     ca = torch.tensor([1e-6, 0.05, 0.2, 0.5, 1.0], dtype=torch.float64)
     ca_astro = torch.full((5,), 0.5, dtype=torch.float64)
     s = {n: y[SCHEMA.idx[n]] for n in SCHEMA.names} | {"ca_smc": ca, "s_smc": torch.zeros(5, dtype=torch.float64)}
-    d, _ = smc_ec.rates(s, q, s["k_p"], torch.full((5,), 30.0, dtype=torch.float64), ca_astro, torch.zeros(5))
+    d, _ = smc_ec.rates(s, q, s["k_p"], torch.full((5,), 30.0, dtype=torch.float64), ca_astro,
+                        torch.zeros(5, dtype=torch.float64))
     j_up = d["s_smc"]  # empty SR: no CICR, no leak
     b, c_b = float(q["B_i"].reshape(-1)[0]), float(q["c_b_i"].reshape(-1)[0])
     text = b * 0.5**2 / (c_b**2 + 0.5**2)
