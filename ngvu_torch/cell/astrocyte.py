@@ -29,9 +29,9 @@ STATES = (
 
 
 def _plc_beta(x, C, v, k_r, k_p, k_pi, n):
+    """J_beta(x) = v x^n/(x^n + K_eff^n), K_eff = K_R (1 + K_p/K_R C/(C + K_pi)) (nM/ms; x in mM)."""
     k_eff = k_r * (1.0 + (k_p / k_r) * C / (C + k_pi))
-    xn = x.clamp(min=0.0) ** n
-    return v * xn / (xn + k_eff**n)
+    return hill(x, k_eff, n, v)
 
 
 def gate_rates(s, P):
@@ -64,10 +64,11 @@ def astrocyte_drift(s, P, glu, gaba, abs_h: bool):
     }
 
 
-def ip3r_noise(s, P, xi, dt, seed_form: bool):
-    """Euler-Maruyama increment of h for one step from standard normals ``xi``."""
+def ip3r_noise(s, P, xi, dt, authors_form: bool):
+    """Euler-Maruyama increment of h for one step from standard normals ``xi`` (``authors_form``: the
+    authors' variance |alpha (1 - h) - beta h|/N_IP3, noise only while 0 <= h <= 1)."""
     alpha, beta = gate_rates(s, P)
-    if seed_form:
+    if authors_form:
         var = (alpha * (1.0 - s.h) - beta * s.h).abs() / P.n_ip3r
         inside = (s.h >= 0.0) & (s.h <= 1.0)
         return torch.where(inside, torch.sqrt(var * dt) * xi, 0.0 * xi)

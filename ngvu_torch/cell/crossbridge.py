@@ -7,7 +7,7 @@ phosphorylated AMp and attached dephosphorylated (latch) AM::
     dMp/dt  = K4 AMp + K1 M - (K2 + K3) Mp
     dAMp/dt = K3 Mp + K6 AM - (K4 + K5) AMp
     dAM/dt  = K5 AMp - (K7 + K6) AM
-    K1 = K6 = gamma_cross Ca^n          (Ca = SMC Ca; astrocytic Ca in the seed code)
+    K1 = K6 = gamma_cross Ca^n          (Ca = SMC Ca; astrocytic Ca in the authors' code)
     K2 = K5 = delta_K (k_mlcp_b + k_mlcp_c cGMP^2/(cGMP^2 + K_m_mlcp^2))      (1/s, cGMP in uM)
     F_r = (AMp + AM)/F_r_max                                                   (active fraction)
 
@@ -17,6 +17,7 @@ is the saturating-Ca maximum of AMp + AM (the paper's normalisation); 1 leaves F
 
 from __future__ import annotations
 
+from ..integrate.gates import hill
 from ..state import StateSchema, Var
 
 SCHEMA = StateSchema([
@@ -28,7 +29,7 @@ SCHEMA = StateSchema([
 
 def mlcp_rate(cgmp, q):
     """K2 = K5 (1/s) from SMC cGMP (uM)."""
-    return q["delta_K"] * (q["k_mlcp_b"] + q["k_mlcp_c"] * cgmp**2 / (cgmp**2 + q["K_m_mlcp"] ** 2))
+    return q["delta_K"] * (q["k_mlcp_b"] + hill(cgmp, q["K_m_mlcp"], 2, q["k_mlcp_c"]))
 
 
 def active_fraction(s, q):

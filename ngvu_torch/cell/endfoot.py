@@ -1,5 +1,5 @@
 """Astrocyte endfoot ions, width and BK channel, and perivascular K+ (Ostby et al. 2009 as used by
-Dormanns et al. 2015; the part the seed code keeps, plus the Dormanns 2015 neuronal K+ input).
+Dormanns et al. 2015; the part the authors' code keeps, plus the Dormanns 2015 neuronal K+ input).
 
 States: astrocyte width R_k (um), ion amounts N_X = [X] x width (mM um = 1e-3 uM m) for Na, K,
 HCO3, Cl in the astrocyte (k) and Na, K, HCO3 in the synaptic cleft (s); perivascular K+ K_p (uM);
@@ -22,7 +22,7 @@ endfoot BK open probability w_k. Fluxes are computed in the code units (uM m/s, 
     dw_k/dt  = psi_w cosh((v_k + v_6)/(2 v_4)) (0.5 (1 + tanh((v_k + v_6)/v_4)) - w_k)
 
 f(t) is the neuronal K+ input and u(t) in [0, 1] the co-transporter gate of the Dormanns 2015
-protocol (both 0 in the paper and seed presets). ``R_decay`` = 0 gives the Dormanns/seed perivascular
+protocol (both 0 in the paper and seed presets). ``R_decay`` = 0 gives the Dormanns/authors' perivascular
 space without a decay term; b (``bk_cleft``) = 1 is the envy-you NO_pathway variant.
 """
 
@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import torch
 
+from ..integrate.gates import hill
 from ..state import StateSchema, Var
 
 SCHEMA = StateSchema([
@@ -55,10 +56,6 @@ def _conc(n_mm_um, width_um):
     return torch.where(c > 0, c, torch.full_like(c, 1e-180))
 
 
-def _hill(x, k, n):
-    return x**n / (x**n + k**n)
-
-
 def rates(s, q, j_kir, k_input, cotransport):
     """Derivatives of :data:`SCHEMA` rows (per second) given the SMC KIR flux ``j_kir`` (uM/s), the
     neuronal K+ input ``k_input`` (dimensionless f(t)) and the co-transporter gate ``cotransport``."""
@@ -75,7 +72,7 @@ def rates(s, q, j_kir, k_input, cotransport):
     e_cl = -rt_f * torch.log(cl_s / cl_k)
     e_nbc = -rt_f * torch.log(na_s * hco3_s**2 / (na_k * hco3_k**2))
     e_bk = rt_f * torch.log(s["k_p"] / k_k)
-    j_nak = q["J_NaK_max"] * _hill(na_k, q["K_Na_k"], 1.5) * _hill(k_s, q["K_K_s"], 1.0)
+    j_nak = q["J_NaK_max"] * hill(na_k, q["K_Na_k"], 1.5) * hill(k_s, q["K_K_s"], 1.0)
     g_bk = q["G_BK_k"] * 1e-12 / q["A_ef_k"] * s["w_k"]
     g_na, g_k, g_cl, g_nbc = q["g_Na_k"], q["g_K_k"], q["g_Cl_k"], q["g_NBC_k"]
     v_k = (g_na * e_na + g_k * e_k + g_cl * e_cl + g_nbc * e_nbc - j_nak * q["Farad"] / UNITCON + g_bk * e_bk) / (

@@ -32,6 +32,8 @@ import torch
 from ..integrate.gates import hill, vtrap
 from ..state import Var
 
+V_REST = -70.0  # mV, rest of the shifted HH membrane (HH 1952 shifted by -5 mV; Hermann et al. Sec. 3.2)
+
 STATES = (
     Var("v", "mV", -150.0, 100.0, "membrane potential"),
     Var("m", "1", -1e-6, 1.0 + 1e-6, "Na activation"),
@@ -60,6 +62,23 @@ def hh_steady(v: torch.Tensor):
     """Gate fixed points ``(m, h, n)`` at ``v``."""
     am, bm, ah, bh, an, bn = hh_rates(v)
     return am / (am + bm), ah / (ah + bh), an / (an + bn)
+
+
+def _ca_gate_exp(v, P):
+    """exp((V_half - V)/k_Ca) of the N-type gate (``P``: ``neuron`` parameters)."""
+    return torch.exp((P.v_half - v) / P.k_ca)
+
+
+def ca_gate_steady(v, P):
+    """N-type gate fixed point m_c,inf(V) = 1/(1 + exp((V_half - V)/k_Ca)) at ``v`` (mV)."""
+    return 1.0 / (1.0 + _ca_gate_exp(v, P))
+
+
+def gate_fixed_points(v, P) -> dict:
+    """Fixed points ``{m, h, n, mc}`` of every bouton gate at ``v`` (mV) for the ``neuron`` parameters
+    ``P``: the zeros of their drifts ``a - b x`` in :func:`bouton_drift`."""
+    m, h, n = hh_steady(v)
+    return {"m": m, "h": h, "n": n, "mc": ca_gate_steady(v, P)}
 
 
 def flux_factor(P) -> float:
@@ -97,7 +116,7 @@ def bouton_drift(s, P, i_app, glu_drive, gaba_drive, extra_g=None, extra_ge=None
         "m": (am, am + bm),
         "h": (ah, ah + bh),
         "n": (an, an + bn),
-        "mc": (1.0 / (P.tau_mc * (1.0 + torch.exp((P.v_half - v) / P.k_ca))), 1.0 / P.tau_mc + 0.0 * v),
+        "mc": (1.0 / (P.tau_mc * (1.0 + _ca_gate_exp(v, P))), 1.0 / P.tau_mc + 0.0 * v),  # (m_c,inf - m_c)/tau
     }
     c, cer, p = s.c, s.cer, s.ip3
     f = flux_factor(P)

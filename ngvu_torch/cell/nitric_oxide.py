@@ -24,7 +24,7 @@ Units: uM, s, um; potentials in mV, the NMDA current in fA (pS mV). Glutamate in
     dcGMP/dt = V_max_sGC E_5c - k_pde cGMP^2/(K_m_pde + cGMP)
     c_w = 1/(eps + alpha e^{gamma cGMP})         (SMC BK Ca shift, uM; smc_ec.bk_activation)
 
-Seed-code variants, each a 0/1 parameter: ``nmda_sign`` = -1 (no leading minus sign, so glutamate
+Authors'-code variants, each a 0/1 parameter: ``nmda_sign`` = -1 (no leading minus sign, so glutamate
 lowers Ca_n), ``buffer_influx`` = 0 (only extrusion buffered), ``pde_linear`` = 1 (K_m_pde x cGMP:
 k_pde/K_m_pde cGMP), ``wss_typos`` = 1 (tau_w for tau_w^2 under the first root, -tau_w^2 under the
 second), ``lumen_radius_scale`` = 1e-6 (R in m with D in um^2/s: a ~1e15 /s sink). With Ca_n < 0

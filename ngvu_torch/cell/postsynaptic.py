@@ -10,9 +10,10 @@ as the products R_in g; they are written here as uS and MOhm with the same produ
     tau_mem dV/dt = -(V - V_rest) - R_in (I_AMPA + I_NMDA + I_GABAa + I_GABAb)
     EPSC = I_AMPA + I_NMDA, IPSC = I_GABAa + I_GABAb, PSP = V
 
-``seed_coded`` reproduces the authors' code (docs/synapse.md): I_NMDA uses the pre-synaptic Glu
-bouton voltage, I_GABAa and I_GABAb use the GABA bouton's Na gate m instead of r_GABAa/r_GABAb,
-I_GABAb uses the Glu bouton voltage, and the Mg block is 1/(1 + exp(-0.062 V [Mg]/3.57)).
+``authors_coded`` (option value ``seed_coded``) reproduces the authors' code (docs/synapse.md):
+I_NMDA uses the pre-synaptic Glu bouton voltage, I_GABAa and I_GABAb use the GABA bouton's Na gate m
+instead of r_GABAa/r_GABAb, I_GABAb uses the Glu bouton voltage, and the Mg block is
+1/(1 + exp(-0.062 V [Mg]/3.57)).
 """
 
 from __future__ import annotations
@@ -29,19 +30,23 @@ STATES = (
     Var("v", "mV", -200.0, 100.0, "spine membrane potential (PSP)"),
 )
 
-
-def mg_block(v, mg, seed_coded: bool):
-    """NMDA Mg block B(V)."""
-    if seed_coded:
-        return 1.0 / (1.0 + torch.exp(-0.062 * v * mg / 3.57))
-    return 1.0 / (1.0 + torch.exp(-0.062 * v) * mg / 3.57)
+# Jahr & Stevens 1990 Mg block B(V) = 1/(1 + exp(-a V) [Mg]/K)
+MG_BLOCK_SLOPE = 0.062  # 1/mV, a
+MG_BLOCK_K = 3.57  # mM, K
 
 
-def currents(s, P, v_pre_glu, m_na_gaba, seed_coded: bool):
+def mg_block(v, mg, authors_coded: bool):
+    """NMDA Mg block B(V) (``authors_coded``: [Mg]/K inside the exponent, as in the authors' code)."""
+    if authors_coded:
+        return 1.0 / (1.0 + torch.exp(-MG_BLOCK_SLOPE * v * mg / MG_BLOCK_K))
+    return 1.0 / (1.0 + torch.exp(-MG_BLOCK_SLOPE * v) * mg / MG_BLOCK_K)
+
+
+def currents(s, P, v_pre_glu, m_na_gaba, authors_coded: bool):
     """Receptor currents (nA) ``(I_AMPA, I_NMDA, I_GABAa, I_GABAb)`` at the step-start state."""
     v = s.v
     i_ampa = P.g_ampa * s.m_ampa * (v - P.e_ampa)
-    if seed_coded:
+    if authors_coded:
         i_nmda = P.g_nmda * s.m_nmda * (v_pre_glu - P.e_nmda) * mg_block(v, P.mg, True)
         i_gabaa = P.g_gabaa * m_na_gaba * (v - P.e_gabaa)
         i_gabab = P.g_gabab * m_na_gaba * (v_pre_glu - P.e_gabab)

@@ -18,9 +18,10 @@ Two release laws (the presets differ here, see docs/synapse.md):
     the released amount and the Poisson rate (events per ms) do not depend on dt. A vesicle fuses
     when its sensor is in state 7 and the refractory period is over (the sensor of a fused vesicle
     restarts unbound), or by a spontaneous event.
-  * ``seed_step`` (authors' code): f_r = 0.5 or 1 per ms is held for one step (the released
-    amount is f_r dt R), the Poisson mean per step is a3 dt_ref/(1 + ...) with dt_ref = 0.01 ms
-    whatever dt is, and the branch rules of the authors' ``quad_step_once.m`` apply.
+  * ``seed_step`` (authors' code, ``authors_step=True`` below): f_r = 0.5 or 1 per ms is held for
+    one step (the released amount is f_r dt R), the Poisson mean per step is a3 dt_ref/(1 + ...)
+    with dt_ref = :data:`AUTHORS_DT_MS` whatever dt is, and the branch rules of the authors'
+    ``quad_step_once.m`` apply.
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ STATES = (
     Var("t_since", "ms", -1e7, 1e7, "time since the last release (refractory clock)"),
 )
 
-SEED_DT_REF = 0.01  # ms, the authors' synapse step: their Poisson mean is per step of this length
+AUTHORS_DT_MS = 0.01  # ms, the authors' synapse (RK4) step: their Poisson mean is per step of this length
+T_SINCE_MAX = 1e6  # ms, cap of the refractory clock (any value >> t_refr: "long expired")
 
 
 def recycling_drift(s, R: dict, f_r):
@@ -77,24 +79,24 @@ def sensor_step(x, c, u, dt, R: dict, linear: bool):
     return x - back.to(x.dtype) + forward.to(x.dtype)
 
 
-def spontaneous_mean(c, R: dict, dt, seed_step: bool):
-    """Poisson mean of spontaneous events in one step."""
+def spontaneous_mean(c, R: dict, dt, authors_step: bool):
+    """Poisson mean of spontaneous events in one step (``authors_step``: per authors' step, whatever dt)."""
     rate = R["a3"] / (1.0 + torch.exp((R["a1"] - c) / R["a2"]))
-    return rate * (SEED_DT_REF if seed_step else dt)
+    return rate * (AUTHORS_DT_MS if authors_step else dt)
 
 
-def release_events(s, c, v, dt, u_x1, u_x2, u_pois, R: dict, seed_step: bool, v_thresh):
+def release_events(s, c, v, dt, u_x1, u_x2, u_pois, R: dict, authors_step: bool, v_thresh):
     """One step of the discrete release machinery.
 
     Returns ``(x1, x2, t_since, f_r, jump, n_vesicles)``: new sensor states, the refractory clock at
-    the step end, the rate f_r (1/ms) to hold over this step (``seed_step``), the fraction of R moved
-    to E at once (``rate``) and the number of vesicles released. The authors' clock is
+    the step end, the rate f_r (1/ms) to hold over this step (``authors_step``: the ``seed_step`` law),
+    the fraction of R moved to E at once (``rate`` law) and the number of vesicles released. The authors' clock is
     ``|t - t_last| > t_refr``; ``t_since = t - t_last`` keeps their initial values (t_last = 1000 ms
     for Glu, 0 for GABA) without storing absolute times.
     """
     refractory_over = s.t_since.abs() > R["t_refr"]
-    k = poisson_small(spontaneous_mean(c, R, dt, seed_step), u_pois, kmax=3)
-    if seed_step:
+    k = poisson_small(spontaneous_mean(c, R, dt, authors_step), u_pois, kmax=3)
+    if authors_step:
         ready = (s.x1 == 7.0).to(c.dtype) + (s.x2 == 7.0).to(c.dtype)
         x1 = sensor_step(s.x1, c, u_x1, dt, R, linear=True)
         x2 = sensor_step(s.x2, c, u_x2, dt, R, linear=True)
@@ -119,5 +121,5 @@ def release_events(s, c, v, dt, u_x1, u_x2, u_pois, R: dict, seed_step: bool, v_
         reset = n > 0
         f_r = torch.zeros_like(c)
         jump = n * R["u_vesicle"]
-    t_since = torch.clamp(torch.where(reset, 0.0 * c, s.t_since) + dt, max=1e6)
+    t_since = torch.clamp(torch.where(reset, 0.0 * c, s.t_since) + dt, max=T_SINCE_MAX)
     return x1, x2, t_since, f_r, jump, n

@@ -20,7 +20,7 @@ J_extr = D Ca (1 + (v - v_d)/R_d), J_VOCC = G_Ca (v - v_Ca1)/(1 + e^{-(v - v_Ca2
 J_NaCa = G_NaCa Ca/(Ca + c_NaCa)(v - v_NaCa), J_Cl = G_Cl (v - v_Cl), J_BK = G_K w (v - v_K),
 J_str = G_str/(1 + e^{-alpha (p R/h - sigma_0)}) (v - E_SAC) (p in mmHg) and the KIR flux
 J_KIR = F_KIR/gamma_i e^{z_5 v + z_3 K_p - z_4} (v - z_1 K_p + z_2) (K_p perivascular K+, uM).
-The stretch term enters dCa with a + sign, as in the Dormanns and seed codes.
+The stretch term enters dCa with a + sign, as in the Dormanns and the authors' codes.
 
 EC::
 
@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import torch
 
+from ..integrate.gates import hill
 from ..state import StateSchema, Var
 
 SCHEMA = StateSchema([
@@ -53,10 +54,6 @@ SCHEMA = StateSchema([
     Var("v_ec", "mV", -200.0, 200.0, "EC membrane potential"),
     Var("ip3_ec", "uM", 0.0, 1e3, "EC IP3"),
 ])
-
-
-def _hill(x, k, n):
-    return x**n / (x**n + k**n)
 
 
 def _buffer(ca, k_d, b_t):
@@ -87,10 +84,10 @@ def rates(s, q, k_p, stress_mmhg, ca_astro, c_w):
     stretch_open = 1.0 / (1.0 + torch.exp(-q["alpha_stretch"] * (stress_mmhg - q["sigma_0"])))
     # --- SMC
     c_up = ca + q["uptake_astro"] * (ca_astro - ca)
-    j_ip3 = q["F_i"] * _hill(ip3, q["K_r_i"], 2)
+    j_ip3 = q["F_i"] * hill(ip3, q["K_r_i"], 2)
     # substrate limit: the SMC pump cannot move more Ca than the SMC has (only acts where c_up > Ca_i)
-    j_up = q["B_i"] * _hill(c_up, q["c_b_i"], 2) * torch.clamp(ca / c_up.clamp_min(1e-12), max=1.0)
-    j_cicr = q["C_i"] * _hill(sr, q["s_c_i"], 2) * _hill(ca, q["c_c_i"], 4)
+    j_up = q["B_i"] * hill(c_up, q["c_b_i"], 2) * torch.clamp(ca / c_up.clamp_min(1e-12), max=1.0)
+    j_cicr = q["C_i"] * hill(sr, q["s_c_i"], 2) * hill(ca, q["c_c_i"], 4)
     j_extr = q["D_i"] * ca * (1.0 + (v - q["v_d"]) / q["R_d_i"])
     j_leak = q["L_i"] * sr
     j_vocc = q["G_Ca_i"] * (v - q["v_Ca1_i"]) / (1.0 + torch.exp(-(v - q["v_Ca2_i"]) / q["R_Ca_i"]))
@@ -113,9 +110,9 @@ def rates(s, q, k_p, stress_mmhg, ca_astro, c_w):
     }
     # --- EC
     log_ca = torch.log10(caj)
-    j_ip3j = q["F_j"] * _hill(ip3j, q["K_r_j"], 2)
-    j_upj = q["B_j"] * _hill(caj, q["c_b_j"], 2)
-    j_cicrj = q["C_j"] * _hill(erj, q["s_c_j"], 2) * _hill(caj, q["c_c_j"], 4)
+    j_ip3j = q["F_j"] * hill(ip3j, q["K_r_j"], 2)
+    j_upj = q["B_j"] * hill(caj, q["c_b_j"], 2)
+    j_cicrj = q["C_j"] * hill(erj, q["s_c_j"], 2) * hill(caj, q["c_c_j"], 4)
     j_cat = q["G_cat_j"] * (q["E_Ca_j"] - vj) * 0.5 * (1.0 + torch.tanh((log_ca - q["m_3_cat_j"]) / q["m_4_cat_j"]))
     lc = log_ca - q["c_j"]
     bk = q["BK_prefactor_j"] * (1.0 + torch.tanh(

@@ -24,7 +24,7 @@ factor to 0.
 
 Presets differ only in parameter values (``params/presets/*.toml``; docs/vascular.md lists every
 difference) and in the initial state: ``paper`` starts at its resting state with R0_pas calibrated so
-that the resting radius equals ``radius_um``; ``seed`` starts from the seed code's ``InitCond.m``;
+that the resting radius equals ``radius_um``; ``seed`` starts from the authors' code's ``InitCond.m``;
 ``dormanns2015``/``dormanns2016`` from the Dormanns ``InitCond.m`` (with the NO switches folded in).
 :class:`DormannsProtocol` gives the K+ (and glutamate) stimuli of those papers.
 """
@@ -49,20 +49,40 @@ SCHEMA = endfoot.SCHEMA + smc_ec.SCHEMA + crossbridge.SCHEMA + wall.SCHEMA + nit
 SWITCHES = ("smc_ec.uptake_astro", "endfoot.bk_cleft", "crossbridge.ca_astro_drive", "wall.constant_area",
             "nitric_oxide.buffer_influx", "nitric_oxide.wss_typos", "nitric_oxide.pde_linear")
 
+# Initial states (state units of :data:`SCHEMA`; radius and R0_pas come from the caller and the table).
+# Endfoot ions, width, K_p and w_k: InitCond.m of both the Dormanns (envy-you) and the authors' code.
 _ASTRO_IC = {"r_k": 0.061, "n_na_k": 0.99796, "n_k_k": 5.52782, "n_hco3_k": 0.58804, "n_cl_k": 0.32879,
              "n_na_s": 4.301041, "n_k_s": 0.0807, "n_hco3_s": 0.432552, "k_p": 3000.0, "w_k": 0.1815e-3}
-# Dormanns 2015/2016 InitCond.m (envy-you); NO-pathway values multiplied by the code's switches.
+# Dormanns 2015/2016 InitCond.m (envy-you); the initial nNOS, eNOS and cGMP are multiplied by the code's
+# NO switches in :meth:`Vascular.init_state` (dormanns2016) or set to the no-NO values (dormanns2015).
 _DORMANNS_IC = _ASTRO_IC | {
     "ca_smc": 0.1649, "s_smc": 1.361, "v_smc": -50.3, "w_smc": 0.234, "ip3_smc": 0.45,
     "ca_ec": 0.5628, "s_ec": 0.8392, "v_ec": -65.24, "ip3_ec": 1.35, "mp": 0.25, "amp": 0.25, "am": 0.25,
     "ca_n": 1e-4, "nnos": 0.3, "no_n": 0.1, "no_k": 0.1, "no_smc": 0.05, "no_ec": 0.05, "cgmp_smc": 12.0,
     "enos": 0.7, "e_b": 1.0 / 3.0, "e_6c": 1.0 / 3.0}
-# Seed code InitCond.m (seed_ngvu_initial_conditions.toml)
-_SEED_IC = _ASTRO_IC | {
+# dormanns2015: Dormanns 2015 has no NO pathway, so NO, nNOS, eNOS and cGMP start (and stay) at 0 and sGC is
+# inactive (E_b = 1; K2 = K5 = 0.5 /s, c_w = 0); Ca_n starts at nitric_oxide.Ca_rest_n.
+_DORMANNS2015_NO_IC = {"nnos": 0.0, "no_n": 0.0, "no_k": 0.0, "no_smc": 0.0, "no_ec": 0.0, "cgmp_smc": 0.0,
+                       "enos": 0.0, "e_6c": 0.0, "e_b": 1.0}
+# The authors' code InitCond.m (seed_ngvu_initial_conditions.toml); the ``seed`` preset starts here.
+_AUTHORS_IC = _ASTRO_IC | {
     "ca_smc": 0.1, "s_smc": 0.1, "v_smc": -60.0, "w_smc": 0.1, "ip3_smc": 0.1,
     "ca_ec": 0.1, "s_ec": 0.1, "v_ec": -75.0, "ip3_ec": 0.1, "mp": 0.25, "amp": 0.25, "am": 0.25,
     "ca_n": 0.1, "nnos": 0.29521, "no_n": 0.0907, "no_k": 0.0907, "no_smc": 0.045, "no_ec": 0.045,
     "cgmp_smc": 8.0, "enos": 0.7017, "e_b": 1.0, "e_6c": 0.0}
+
+# Pseudo-transient continuation of the paper rest (:meth:`Vascular._rest`; our numerical choices): L-stable
+# steps of dt_k = min(REST_DT0_S REST_DT_GROWTH^k, REST_DT_MAX_S), k < REST_STEPS (about 22 min simulated),
+# then the rest must have a relative residual |f|/max(|y|, REST_SCALE_FLOOR) below REST_RESIDUAL and no
+# Jacobian eigenvalue with real part above REST_GROWTH_RATE.
+REST_STEPS = 120
+REST_DT0_S = 0.05  # s, first step
+REST_DT_GROWTH = 1.1  # step growth factor
+REST_DT_MAX_S = 20.0  # s, largest step
+REST_SCALE_FLOOR = 1e-3  # state units, floor of the residual scale
+REST_RESIDUAL = 1e-6  # 1/s, largest relative residual of a rest
+REST_GROWTH_RATE = 1e-6  # 1/s, largest eigenvalue real part of a stable rest
+
 OBSERVABLES = {
     "radius": ("um", "vessel radius"), "ca_smc": ("uM", "SMC Ca"), "ca_ec": ("uM", "EC Ca"),
     "ip3_smc": ("uM", "SMC IP3"), "ip3_ec": ("uM", "EC IP3"), "v_smc": ("mV", "SMC membrane potential"),
@@ -229,7 +249,7 @@ class Vascular:
     def advance(self, y, p, inputs, dt_s, status):
         """Step, then freeze every column with a fatal status (its state stays at the last good value).
 
-        A column whose neuronal Ca reaches the nNOS activation pole (only the seed's wrong-signed NMDA
+        A column whose neuronal Ca reaches the nNOS activation pole (only the authors' wrong-signed NMDA
         current gets there) gets NO_POLE: its step is redone from the window start with Ca_n and nNOS
         held at their values there, and they stay held. The authors' loose-tolerance solver steps
         across the pole with a path-dependent nNOS (notes 4.3); the radius does not depend on it."""
@@ -263,14 +283,14 @@ class Vascular:
             raise ConfigError(f"radius_um = {float(bad[0]) if bad.numel() else 'empty'!r}: every unit needs a "
                               "finite radius > 0 um")
         batch = max(r.numel(), p.shape[1])
-        ic = dict(_SEED_IC if self.preset == "seed" else _DORMANNS_IC)
+        ic = dict(_AUTHORS_IC if self.preset == "seed" else _DORMANNS_IC)
         if self.preset == "dormanns2015":  # no NO pathway: no sGC activity, K2 = K5 = 0.5, c_w = 0
-            ic |= {k: 0.0 for k in ("nnos", "no_n", "no_k", "no_smc", "no_ec", "cgmp_smc", "enos", "e_6c")}
-            ic |= {"e_b": 1.0, "ca_n": self.params.value("nitric_oxide.Ca_rest_n")}
+            ic |= _DORMANNS2015_NO_IC | {"ca_n": self.params.value("nitric_oxide.Ca_rest_n")}
         elif self.preset == "dormanns2016":  # the code's nNOS/eNOS/cGMP switches
             nos_n = (self.row(p, "nitric_oxide.V_maxNOS") > 0).to(p.dtype)
             nos_j = ((self.row(p, "nitric_oxide.K_dis") + self.row(p, "nitric_oxide.g_max")) > 0).to(p.dtype)
-            ic |= {"nnos": 0.3 * nos_n, "enos": 0.7 * nos_j, "cgmp_smc": 12.0 * torch.maximum(nos_n, nos_j)}
+            ic |= {"nnos": _DORMANNS_IC["nnos"] * nos_n, "enos": _DORMANNS_IC["enos"] * nos_j,
+                   "cgmp_smc": _DORMANNS_IC["cgmp_smc"] * torch.maximum(nos_n, nos_j)}
         ic |= {"radius": r.expand(batch), "r0_pas": self.row(p, "wall.R0_pas")}
         y = SCHEMA.stack({k: torch.as_tensor(v, dtype=p.dtype, device=p.device).expand(batch)
                           for k, v in ic.items()}, batch, dtype=p.dtype, device=p.device)
@@ -283,13 +303,14 @@ class Vascular:
         """Resting state at the given radius: clamp R, relax the rest to steady state by L-stable steps of
         growing length (pseudo-transient continuation), then calibrate R0_pas (:func:`wall.calibrated_r0_pas`)."""
         u = self._inputs(p, inputs)
-        for k in range(120):
-            y = self.step(y, p, u, min(0.05 * 1.1**k, 20.0), clamp_radius=True, rtol=math.inf)
+        for k in range(REST_STEPS):
+            y = self.step(y, p, u, min(REST_DT0_S * REST_DT_GROWTH**k, REST_DT_MAX_S), clamp_radius=True,
+                          rtol=math.inf)
         f = self.rhs(y, p, u)
         f[SCHEMA.idx["radius"]] = 0.0
-        scale = y.abs().clamp_min(1e-3)
+        scale = y.abs().clamp_min(REST_SCALE_FLOOR)
         res = (f.abs() / scale).max(dim=0).values
-        if not bool(torch.isfinite(y).all()) or bool((res > 1e-6).any()):
+        if not bool(torch.isfinite(y).all()) or bool((res > REST_RESIDUAL).any()):
             b = int(torch.argmax(torch.nan_to_num(res, nan=math.inf)))
             raise ConfigError(f"paper preset: no steady resting state for unit {b} (relative residual "
                               f"{float(res[b]):.3g} /s); the parameters (e.g. smc_ec.J_PLC = "
@@ -304,7 +325,7 @@ class Vascular:
         jac = jacobian(lambda z: self.rhs(z, p, u), y)[1]
         keep = [i for i, n in enumerate(SCHEMA.names) if n != "r0_pas"]
         growth = torch.linalg.eigvals(jac[:, keep][:, :, keep]).real.amax(dim=1)
-        if bool((growth > 1e-6).any()):
+        if bool((growth > REST_GROWTH_RATE).any()):
             b = int(torch.argmax(growth))
             raise ConfigError(f"paper preset: the resting state of unit {b} is unstable (growth rate "
                               f"{float(growth[b]):.3g} /s, e.g. vasomotion for smc_ec.J_PLC = "

@@ -5,7 +5,7 @@ Lengths in um, pressures in Pa, time in s::
     dR/dt = R0_pas/eta (R p/h - E(F_r) (R - R0(F_r))/R0(F_r))
     E(F_r) = E_pas + F_r (E_act - E_pas),   R0(F_r) = R0_pas (1 + F_r (alpha - 1))
     h = h_over_R R                                   (Dormanns, paper)
-    h = sqrt(R^2 + 2 r_b h_0 + h_0^2) - R            (constant wall area; seed code)
+    h = sqrt(R^2 + 2 r_b h_0 + h_0^2) - R            (constant wall area; authors' code)
 
 With h = h_over_R R the steady radius is R* = R0(F_r) (1 + p/(h_over_R E(F_r))), so a unit whose
 resting radius must equal its network segment radius R_seg gets

@@ -33,7 +33,11 @@ def vtrap(x: torch.Tensor, y: float) -> torch.Tensor:
     return torch.where(small, y * (1.0 - 0.5 * x / y), xs / torch.expm1(xs / y))
 
 
-def hill(x: torch.Tensor, k, n) -> torch.Tensor:
-    """``x^n / (x^n + k^n)`` for x >= 0 (negative x counts as 0)."""
+def hill(x: torch.Tensor, k, n, vmax=None) -> torch.Tensor:
+    """Hill function ``x^n / (x^n + k^n)``, times ``vmax`` where given (``vmax x^n / (x^n + k^n)``),
+    for x >= 0 (negative x counts as 0); ``k`` in the units of ``x``, ``n`` dimensionless.
+
+    The one Hill curve of the cell mechanisms (synapse and vascular block alike).
+    """
     xn = x.clamp(min=0.0) ** n
-    return xn / (xn + k**n)
+    return xn / (xn + k**n) if vmax is None else vmax * xn / (xn + k**n)
