@@ -21,12 +21,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ngvu_torch.cell.unit import SUBMODELS, VARIABLES, UnitModel
+from ngvu_torch import simulate
+from ngvu_torch.cell.unit import VARIABLES
 from ngvu_torch.commands.cell import plot
-from ngvu_torch.commands.synapse import to_dataset
 from ngvu_torch.integrate import status as st
-from ngvu_torch.models import RunRequest
-from ngvu_torch.params import load_params
 
 
 def main():
@@ -38,33 +36,30 @@ def main():
     ap.add_argument("--out", default="benchmarks/results/unit_long_run.json")
     args = ap.parse_args()
     radii = torch.linspace(2.0, 4.5, args.units, dtype=torch.float64)
-    req = RunRequest(member_ids=torch.arange(1), n_units=args.units, duration_s=args.duration,
-                     record=tuple(VARIABLES), record_dt_ms=1000.0, seed=args.seed, inputs={"radius_um": radii},
-                     progress=True)
     t0 = time.perf_counter()
-    params = load_params(SUBMODELS, args.preset)
-    r = UnitModel().run(params, req, compile=True)
+    ds = simulate("unit", preset=args.preset, n_units=args.units, duration_s=args.duration, record_dt_ms=1000.0,
+                  seed=args.seed, inputs={"radius_um": radii}, compile=True, progress=True)
     wall = time.perf_counter() - t0
-    status = [st.NAMES[int(c)] for c in r.status]
+    status = [st.NAMES[int(c)] for c in ds.status.values]
     print(f"{args.preset}: {args.units} units x {args.duration:g} s in {wall:.0f} s wall "
           f"({args.units * args.duration / wall:.3g} unit-s/s); member status: {', '.join(status)}")
     ranges = {}
-    for name, v in r.variables.items():
-        a = v.double().numpy()
+    for name in VARIABLES:
+        a = ds[name].values
         ranges[name] = {"min": float(np.nanmin(a)), "max": float(np.nanmax(a)), "unit": VARIABLES[name][0],
                         "finite": bool(np.isfinite(a).all())}
         print(f"  {name:<20} {ranges[name]['min']:>12.5g} .. {ranges[name]['max']:<12.5g} {VARIABLES[name][0]}")
     for name in ("release_events_glu", "release_events_gaba"):
-        ranges[name]["total"] = float(r.variables[name].sum())
+        ranges[name]["total"] = float(ds[name].sum())
         print(f"  {name} over the run: {ranges[name]['total']:.0f} (all units)")
-    radius = r.variables["radius"][0].double().numpy()
+    radius = ds.radius.values[0]
     rel = radius / radii.numpy()[:, None]
     print(f"radius / segment radius over the run: {rel.min():.3f} .. {rel.max():.3f}, mean {rel.mean():.4f}")
     ranges["radius_relative"] = {"min": float(rel.min()), "max": float(rel.max()), "mean": float(rel.mean())}
     print("radius per unit: first/last/min/max (um): "
           + "; ".join(f"{x[0]:.3f}/{x[-1]:.3f}/{x.min():.3f}/{x.max():.3f}" for x in radius))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    pngs = plot(to_dataset(r, VARIABLES, params, {"model": "unit"}), Path(args.out))
+    pngs = plot(ds, Path(args.out))
     print("plots: " + ", ".join(str(p) for p in pngs))
     Path(args.out).write_text(json.dumps({"preset": args.preset, "duration_s": args.duration, "units": args.units,
                                           "wall_s": wall, "status": status, "ranges": ranges,

@@ -1,20 +1,37 @@
-"""The protocol every batched model offers to the CLI and the ensemble layer, and the registry.
+"""The driver protocol every model offers, and the registry of models.
 
-A *member* is one realisation (parameters, noise seed); a *unit* is one 0D NGVU (one capillary
-segment). The batch index is ``member * n_units + unit``. Random numbers depend on
-(seed, global member id, unit, step, stream) only, so a member's trajectory does not depend on which
-chunk, batch position or worker computes it.
+A *member* is one realisation (parameters, noise seed); its second axis is the model's ``axis``:
+``unit`` (0D NGVU units; one per capillary segment), ``segment`` (the capillary network) or
+``vessel`` (the arterial network). For the cell models the batch index is
+``member * n_units + unit``. Random numbers depend on (seed, global member id, unit, step, stream)
+only, so a member's trajectory does not depend on which chunk, batch position or worker computes it.
+
+A driver is stateful in the way a solver is: :meth:`Driver.init` builds the batched state for a
+:class:`RunRequest`, :meth:`Driver.advance` moves it forward by a duration with the inputs of that
+interval, :meth:`Driver.observe` reports named observables (units in :attr:`Driver.variables`) and
+:meth:`Driver.status` gives the per-member status codes (:mod:`ngvu_torch.integrate.status`).
+:func:`ngvu_torch.simulation.run` records any driver on a time grid; the coupled loop advances
+several drivers once per heartbeat. Quantities that a step sums (release events) are named
+observables of the last :meth:`Driver.advance`, never positions in a tuple.
 """
 
 from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, NamedTuple, Protocol
 
 import torch
 
 from .errors import ConfigError
+
+
+class Observable(NamedTuple):
+    """A recordable quantity or input: its units and long name. Its dims after ``member`` are
+    ``(driver.axis,)`` unless the driver's ``dims`` says otherwise (``time`` is appended by the recorder)."""
+
+    units: str
+    long_name: str
 
 
 @dataclass
@@ -34,31 +51,173 @@ class RunRequest:
     device: str = "cpu"
     dtype: torch.dtype = torch.float64
     progress: bool = False
+    options: dict[str, Any] = field(default_factory=dict)  # model options (validated by the driver)
+    compile: bool = False
+    network: Any = None  # the resolved network of the drivers that take one (``layout``), else None
+
+    @property
+    def members(self) -> int:
+        return self.member_ids.numel()
 
 
 @dataclass
 class RunResult:
-    """Recorded variables ``[members, n_units, n_time]`` (float), times (s), statuses ``[members]`` (int8)."""
+    """Recorded variables ``[members, *dims, n_time]``, times (s), statuses ``[members]`` (int8)."""
 
     time_s: torch.Tensor
     variables: dict[str, torch.Tensor]
     status: torch.Tensor
 
 
-class BatchModel(Protocol):
+class Driver(Protocol):
     name: str
+    axis: str  # the dim after member: unit | segment | vessel
     submodels: tuple[str, ...]  # packaged parameter files it reads
     presets: tuple[str, ...]
-    variables: dict[str, tuple[str, str]]  # recordable name -> (units, long name)
+    variables: dict[str, Observable]  # recordable name -> (units, long name)
+    inputs: dict[str, Observable]  # accepted inputs, each [members, n_axis] (a scalar or [n_axis] broadcasts)
+    dims: dict[str, tuple[str, ...]]  # dims after member of the observables that are not (axis,)
 
-    def run(self, params, request: RunRequest) -> RunResult: ...
+    def grain_ms(self, params, request: RunRequest) -> float:
+        """The interval (ms) that every advance and record interval must be a multiple of."""
+
+    def auto_compile(self, params, request: RunRequest) -> bool:
+        """Whether ``compile="auto"`` compiles this run (``request.duration_s`` long)."""
+
+    def init(self, params, request: RunRequest) -> Any:
+        """The batched state at t = 0 (inputs of the request are the initial/default inputs)."""
+
+    def advance(self, state, duration_s: float, inputs: dict[str, torch.Tensor] | None = None) -> Any:
+        """The state ``duration_s`` later, with ``inputs`` (``[members, n_axis]``) held over the interval."""
+
+    def observe(self, state, names) -> dict[str, torch.Tensor]:
+        """Observables ``[members, *dims]`` (output units) of the current state."""
+
+    def status(self, state) -> torch.Tensor:
+        """Per-member status codes ``[members]`` (int8)."""
 
 
-_REGISTRY = {"synapse": "ngvu_torch.cell.synapse:SynapseModel", "unit": "ngvu_torch.cell.unit:UnitModel"}
+class DriverBase:
+    """Shared parts of the drivers: building and checking a request (:meth:`request`), ``run`` (record a
+    request on its grid), record checks and dims. A driver sets ``name``, ``axis``, ``submodels``,
+    ``presets``, ``variables``, ``inputs``, ``record_dt_ms`` (default record interval) and implements
+    ``grain_ms``, ``init``, ``advance``, ``observe``, ``status``; ``layout`` and ``parse_options`` where
+    it takes a network or options."""
+
+    dims: dict[str, tuple[str, ...]] = {}
+    inputs: dict[str, Observable] = {}
+    grain_name = "the step"
+
+    def variable_dims(self, name: str) -> tuple[str, ...]:
+        """Dims of observable ``name`` after ``member`` (without ``time``)."""
+        return self.dims.get(name, (self.axis,))
+
+    def default_record(self, params) -> tuple[str, ...]:
+        return tuple(self.variables)
+
+    def auto_compile(self, params, request: RunRequest) -> bool:
+        return False
+
+    def layout(self, n_units: int | None, network, inputs: dict) -> tuple[int, dict, Any]:
+        """``(entries along the axis, inputs, resolved network)`` from ``n_units``/``network`` (this driver:
+        ``n_units`` only, no network)."""
+        if network is not None:
+            raise ConfigError(f"network: model {self.name} takes no network")
+        n = 1 if n_units is None else n_units
+        if not (isinstance(n, int) and not isinstance(n, bool) and n >= 1):
+            raise ConfigError(f"n_units = {n!r}: must be an integer >= 1")
+        return n, inputs, None
+
+    def parse_options(self, options: dict) -> dict:
+        """Validated model options (this driver: none)."""
+        if options:
+            raise ConfigError(f"options: model {self.name} takes no options (got {', '.join(options)})")
+        return {}
+
+    def check_option_names(self, options: dict, allowed) -> None:
+        unknown = sorted(set(options) - set(allowed))
+        if unknown:
+            raise ConfigError(f"options: unknown option(s) {', '.join(unknown)} of model {self.name}; allowed: "
+                              f"{', '.join(allowed)}")
+
+    def request(self, params, *, member_ids: torch.Tensor, duration_s: float, record, n_units=None, network=None,
+                record_dt_ms=None, per_member=None, per_unit=None, inputs=None, seed: int = 0,
+                dtype=torch.float64, device="cpu", progress=False, options=None, dt_ms=None) -> RunRequest:
+        """A checked :class:`RunRequest`: record names, parameter names and shapes, input names and shapes,
+        options; each error names the field, the value and what is allowed."""
+        n, inputs, network = self.layout(n_units, network, dict(inputs or {}))
+        m = member_ids.numel()
+        self.check_record(record)
+        if not (isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0):
+            raise ConfigError(f"seed = {seed!r}: must be an integer >= 0")
+        known = set(params)
+        cols = {}
+        for what, table, shape in (("per_member", per_member or {}, (m,)), ("per_unit", per_unit or {}, (m, n))):
+            for name, v in table.items():
+                if name not in known:
+                    raise ConfigError(f"{what}: {params._unknown(name, 'parameter')}")
+                t = torch.as_tensor(v, dtype=torch.float64)
+                if tuple(t.shape) != shape:
+                    raise ConfigError(f"{what}[{name!r}]: shape {tuple(t.shape)}; allowed: {shape} "
+                                      f"({m} members{'' if what == 'per_member' else f' x {n} {self.axis}s'})")
+                for x in t.reshape(-1).unique().tolist():
+                    params[name].check(x, f"{what}[{name!r}]")
+                cols.setdefault(what, {})[name] = t
+        return RunRequest(
+            member_ids=member_ids, n_units=n, duration_s=duration_s, record=tuple(record),
+            record_dt_ms=self.record_dt_ms if record_dt_ms is None else record_dt_ms, seed=seed, dt_ms=dt_ms,
+            per_member=cols.get("per_member", {}), per_unit=cols.get("per_unit", {}),
+            inputs=self.check_inputs(inputs, m, n), device=device, dtype=dtype, progress=progress,
+            options=self.parse_options(dict(options or {})), network=network)
+
+    def check_inputs(self, inputs: dict, members: int, n: int) -> dict[str, torch.Tensor]:
+        """Inputs as float64 ``[members, n]`` tensors (a scalar or ``[n]`` broadcasts); names from :attr:`inputs`."""
+        out = {}
+        for name, v in (inputs or {}).items():
+            if name not in self.inputs:
+                raise ConfigError(f"inputs: unknown input {name!r} of model {self.name}; allowed: "
+                                  f"{', '.join(self.inputs) or 'none'}")
+            t = torch.as_tensor(v, dtype=torch.float64)
+            if t.dim() == 0 or (t.dim() == 1 and t.numel() == n):
+                t = t.expand(members, n)
+            if tuple(t.shape) != (members, n):
+                raise ConfigError(f"inputs[{name!r}]: shape {tuple(t.shape)}; allowed: a scalar, ({n},) or "
+                                  f"({members}, {n}) for {members} members x {n} {self.axis}s")
+            if not bool(torch.isfinite(t).all()):
+                raise ConfigError(f"inputs[{name!r}]: non-finite value; allowed: finite {self.inputs[name].units}")
+            out[name] = t
+        return out
+
+    def run(self, params, request: RunRequest, compile: bool | None = None, **options) -> RunResult:
+        """Record ``request`` (``compile``/``options`` override the request's); see :func:`ngvu_torch.simulation.run`."""
+        from .simulation import run
+
+        if compile is not None:
+            request.compile = compile
+        if options:
+            request.options = self.parse_options({**request.options, **options})
+        return run(self, params, request)
+
+    def check_record(self, names) -> None:
+        unknown = [n for n in names if n not in self.variables]
+        if unknown:
+            raise ConfigError(f"record: unknown variable(s) {unknown} of model {self.name}; allowed: "
+                              f"{', '.join(self.variables)}")
+        if len(set(names)) != len(names):
+            raise ConfigError(f"record = {list(names)!r} lists a variable twice")
 
 
-def get_model(name: str) -> BatchModel:
-    """The registered model ``name`` (``synapse``, ``unit``)."""
+_REGISTRY = {
+    "synapse": "ngvu_torch.cell.synapse:SynapseModel",
+    "unit": "ngvu_torch.cell.unit:UnitModel",
+    "vascular": "ngvu_torch.cell.unit:VascularModel",
+    "arterial": "ngvu_torch.arterial.driver:ArterialDriver",
+    "capillary": "ngvu_torch.micro.driver:CapillaryDriver",
+}
+
+
+def get_model(name: str):
+    """The registered model ``name`` (``synapse``, ``unit``, ``vascular``, ``arterial``, ``capillary``)."""
     if name not in _REGISTRY:
         raise ConfigError(f"unknown model {name!r}; allowed: {', '.join(sorted(_REGISTRY))}")
     mod, cls = _REGISTRY[name].split(":")

@@ -22,12 +22,15 @@ TOY_TOML = '[meta]\nsubmodel = "toy"\nunits = "uM, s"\ndescription = "test model
 NAMES = tuple(f"toy.{p[0]}" for p in PARAMS)
 
 
-class ToyModel:
+class ToyModel(models.DriverBase):
+    """A model with its own ``run`` (the ensemble layer needs no more); inputs are accepted and unused."""
+
     name = "toy"
     submodels = ("toy",)
     presets = ("paper",)
     variables = {"x": ("uM", "toy state"), "x2": ("uM^2", "square of the toy state"),
                  "up": ("1", "upward crossings of mu per record interval")}
+    inputs = {"radius_um": models.Observable("um", "unused")}
 
     def run(self, params, request):
         m, u = request.member_ids.numel(), request.n_units

@@ -6,7 +6,9 @@
 relative change of p and Q at every outlet is below ``tol`` and returns the last beat in mmHg and
 cm^3/s. Each member has its own CFL-controlled step (dt = T / n, n a multiple of the samples per
 beat, from the largest (|u| + c)/dx of its previous beat), its own beat count, and is frozen once
-periodic, so a member's result does not depend on the batch it runs in.
+periodic, so a member's result does not depend on the batch it runs in. One beat is :func:`beat` on
+a :class:`BeatLoop` (:func:`start` at t = 0, :func:`result` the last beat); :func:`run` loops over it
+until periodic, the arterial driver (driver.py) by whole beats.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ SITES = ("inlet", "mid", "outlet")
 # largest sampled node-balance residual (relative to the member's largest end flow) before
 # SOLVER_FAILURE; converged solves sit at ~1e-10 (float64) and ~1e-4 (float32, round-off)
 NEWTON_TOL = {torch.float64: 1e-3, torch.float32: 1e-2}
+# arterial.toml values that may differ per member (ArterialModel); the period is the beat of the loop
+PER_MEMBER = ("rho", "poisson_ratio", "haematocrit", "mu_plasma", "p_venous", "qmax", "systole_fraction", "cfl")
 
 
 @dataclass
@@ -65,15 +69,27 @@ class State:
 class ArterialModel:
     """A batch of members on one network. ``outlets="rcr"`` or ``"matched"`` (R1 = Z0 to p = 0).
 
-    Vessel v gets ``max(min_cells, round(L_v cells_per_cm))`` cells. ``compile=True`` fuses the step
-    with ``torch.compile`` (a one-off compilation of about a minute; several times faster per step).
+    ``arterial`` holds the arterial.toml values (floats); the ones in :data:`PER_MEMBER` may instead be
+    ``[B]`` tensors, one value per member (the period, the beat of the loop, is shared). Vessel v gets
+    ``max(min_cells, round(L_v cells_per_cm))`` cells. ``compile=True`` fuses the step with
+    ``torch.compile`` (a one-off compilation of about a minute; several times faster per step).
     """
 
     def __init__(self, net: Network, arterial: dict, members: int = 1, factors=None, cells_per_cm: float = 1.0,
                  inflow=None, outlets: str = "rcr", newton_iters: int = 2, min_cells: int = 1, compile: bool = False,
                  dtype=torch.float64, device="cpu"):
-        if not (0.0 < arterial["cfl"] <= 1.0):
-            raise ConfigError(f"arterial.cfl = {arterial['cfl']!r}; MUSCL-Hancock is stable for 0 < CFL <= 1")
+        per = {k: torch.as_tensor(v, dtype=torch.float64).cpu().reshape(-1) for k, v in arterial.items()
+               if torch.is_tensor(v)}
+        for k, v in per.items():
+            if k not in PER_MEMBER:
+                raise ConfigError(f"per-member arterial.{k}: not allowed; allowed: "
+                                  f"{', '.join(f'arterial.{n}' for n in PER_MEMBER)}")
+            if v.numel() != members:
+                raise ConfigError(f"per-member arterial.{k}: {v.numel()} values; allowed: one per member ({members})")
+        cfl = per.get("cfl", torch.tensor([arterial["cfl"]], dtype=torch.float64))
+        bad_cfl = [x for x in cfl.tolist() if not 0.0 < x <= 1.0]
+        if bad_cfl:
+            raise ConfigError(f"arterial.cfl = {bad_cfl[0]!r}; MUSCL-Hancock is stable for 0 < CFL <= 1")
         if not (cells_per_cm > 0 and math.isfinite(cells_per_cm)):
             raise ConfigError(f"cells_per_cm = {cells_per_cm!r}; must be > 0")
         if outlets not in ("rcr", "matched"):
@@ -81,10 +97,15 @@ class ArterialModel:
         if members < 1:
             raise ConfigError(f"members = {members!r}; must be >= 1")
         self.net, self.members, self.dtype, self.device = net, members, dtype, device
-        self.cfl, self.newton_iters = arterial["cfl"], newton_iters
-        self.inflow = inflow or HalfSineInflow(arterial["qmax"], arterial["period"], arterial["systole_fraction"])
+        kw = dict(dtype=dtype, device=device)
+        self.cfl, self.newton_iters = per.get("cfl", arterial["cfl"]), newton_iters  # float or [B] (CPU)
+        sine = {k: per[k].to(**kw) if k in per else arterial[k] for k in ("qmax", "systole_fraction")}
+        self.inflow = inflow or HalfSineInflow(sine["qmax"], arterial["period"], sine["systole_fraction"])
         self.period = self.inflow.period
-        mv = member_vessels(net, arterial, members, factors, dtype, device)
+        col = arterial | {k: v.view(-1, 1) for k, v in per.items()}  # per-member values as [B, 1] columns
+        mv = member_vessels(net, col, members, factors, dtype, device)
+        if torch.is_tensor(mv.rho):
+            mv.rho = mv.rho.to(**kw)
         self.mv = mv
         self.grid = g = PackedGrid(net.length, cells_per_cm, min_cells)
         self.kappa_slot = g.per_slot(mv.kappa)
@@ -100,9 +121,9 @@ class ArterialModel:
             a0=both(mv.a0), g0=both(mv.g0), c0=both(mv.c0), rho=mv.rho)
         self.term_end = (nv + net.terminals).to(device)
         self.term_node = net.outlet_node[net.terminals].to(device)
-        pv = mmhg_to_dyncm2(arterial["p_venous"]) if outlets == "rcr" else 0.0
-        self.p_venous = pv
-        pv_t = torch.full((members, 1), pv, dtype=dtype, device=device)
+        pv = mmhg_to_dyncm2(col["p_venous"]) if outlets == "rcr" else 0.0
+        self.p_venous = pv = pv.to(**kw) if torch.is_tensor(pv) else pv
+        pv_t = pv if torch.is_tensor(pv) else torch.full((members, 1), pv, dtype=dtype, device=device)
         z0 = mv.z0[:, net.terminals]
         if outlets == "rcr":
             self.wk = Windkessels.from_totals(mv.rt, mv.ct, z0, pv_t, net.terminals + 1)
@@ -244,99 +265,154 @@ def simulate(network: Network | str | None = None, *, members: int = 1, override
                progress=progress)
 
 
-def run(model: ArterialModel, beats: int, tol: float, init: str = "steady", samples_per_beat: int = 100,
-        min_beats: int = 2, progress: bool = False) -> ArterialResult:
-    """The beat loop of :func:`simulate` on an assembled model."""
-    b, S, T, dev, dt_ = model.members, samples_per_beat, model.period, model.device, model.dtype
+@dataclass
+class BeatLoop:
+    """The beat loop in flight (:func:`start`, :func:`beat`, :func:`result`): the state, the last beat's
+    samples and the per-member bookkeeping. ``running`` members take the next beat; the others (periodic
+    or failed) are frozen with their last beat. Tensors are ``[B, ...]``; ``running``, ``flow``,
+    ``pressure``, ``mean_outlet_flow``, ``vol37``, ``lam_max``, ``cfl_max`` on the model's device, the
+    rest on the CPU."""
+
+    s: State
+    samples: int  # S, samples per beat
+    t37: int  # terminal index of vessel 37 (or the last terminal)
+    running: torch.Tensor  # [B] bool
+    status: torch.Tensor  # [B] int8 codes of ngvu_torch.integrate.status
+    n_beats: torch.Tensor  # [B] int64, beats simulated
+    flow: torch.Tensor  # [B, V, 3, S] cm^3/s at SITES over the last beat
+    pressure: torch.Tensor  # [B, V, 3, S] mmHg
+    mean_outlet_flow: torch.Tensor  # [B, n_terminals] cm^3/s, beat mean of Q* (exact step sums)
+    rel_change: torch.Tensor  # [B] float64, last beat-to-beat relative change (inf before the first beat)
+    converged: torch.Tensor  # [B] bool
+    vol37: torch.Tensor  # [B] float64, cm^3 through the outlet of vessel 37 since t = 0
+    lam_max: torch.Tensor  # [B] 1/s, largest (|u| + c)/dx of the last beat (+2 %; initial state +10 %)
+    cfl_max: torch.Tensor  # [B] largest sampled Courant number
+    steps: torch.Tensor  # [B] int64, time steps of the last beat
+    history: list = field(default_factory=list)  # per beat: rel change [B] (NaN for frozen members)
+    beat: int = 0  # beats taken by the loop; the next beat starts at t = beat T
+
+
+def start(model: ArterialModel, init: str = "steady", samples_per_beat: int = 100) -> BeatLoop:
+    """The beat loop at t = 0 from :meth:`ArterialModel.initial_state` ``init``."""
+    b, S, dev, dt_ = model.members, samples_per_beat, model.device, model.dtype
     s = model.initial_state(init)
     nv, nt = model.net.n_vessels, model.net.terminals.numel()
-    running = torch.ones(b, dtype=torch.bool, device=dev)
-    status = torch.zeros(b, dtype=torch.int8)
-    n_beats = torch.zeros(b, dtype=torch.int64)
     flow = torch.zeros(b, nv, 3, S, dtype=dt_, device=dev)
-    pres = torch.zeros_like(flow)
-    mean_out = torch.zeros(b, nt, dtype=dt_, device=dev)
-    rel = torch.full((b,), math.inf, dtype=torch.float64)
-    converged = torch.zeros(b, dtype=torch.bool)
     t37 = model.net.terminal_index(37) if model.net.n_vessels >= 37 and 36 in model.net.terminals else nt - 1
-    vol37 = torch.zeros(b, dtype=torch.float64, device=dev)
-    lam_max = model.max_speed(s) * 1.1
-    cfl_max = torch.zeros(b, dtype=dt_, device=dev)
-    steps = torch.zeros(b, dtype=torch.int64)
-    history = []
-    bar = tqdm(range(beats), desc="arterial beats", unit="beat", disable=not progress)
-    for beat in bar:
-        lam = torch.nan_to_num(lam_max, nan=1.0, posinf=1.0).clamp_min(1e-12).cpu().double()
-        m = torch.ceil(T * lam / (model.cfl * S)).to(torch.int64).clamp_min(1)  # steps per sample
-        steps = torch.where(running.cpu(), m * S, steps)
-        dt = (T / (m * S).double()).to(dtype=dt_, device=dev).view(b, 1)
-        m_list, run_list = m.tolist(), running.cpu().tolist()
-        n_max = max(mi * S for mi, r in zip(m_list, run_list) if r)
-        uniform = all(r for r in run_list) and len(set(m_list)) == 1
-        n_own = (m * S).to(dev)
-        old_flow, old_pres = flow.clone(), pres.clone()
-        vol_out = torch.zeros(b, nt, dtype=dt_, device=dev)
-        lam_beat = torch.zeros(b, dtype=dt_, device=dev)
-        res_beat = torch.zeros(b, dtype=dt_, device=dev)
-        t0 = beat * T
-        for j in range(n_max):
-            rec = [k for k in range(b) if run_list[k] and j % m_list[k] == 0 and j < m_list[k] * S]
-            if rec:
-                q_s, p_s = model.sites(s)
-                lam_s = model.max_speed(s)
-                if uniform:
-                    flow[..., j // m_list[0]], pres[..., j // m_list[0]] = q_s, p_s
-                    lam_beat = torch.maximum(lam_beat, lam_s)
-                else:
-                    for k in rec:
-                        flow[k, ..., j // m_list[k]], pres[k, ..., j // m_list[k]] = q_s[k], p_s[k]
-                        lam_beat[k] = torch.maximum(lam_beat[k], lam_s[k])
-            t_half = t0 + (j + 0.5) * dt[:, 0]
-            new, fl = model.step(s, t_half, dt)
-            q_term = fl.q_term
-            if rec:  # node balance of this solve, relative to the member's largest end flow
-                res = model.coupling.residual(new.star[:, 1], new.p_node, fl.q0, fl.q1).abs().amax(1)
-                res = res / new.star[:, 1].abs().amax(1).clamp_min(1e-30)
-                res_beat[rec] = torch.maximum(res_beat[rec], res[rec])
+    return BeatLoop(
+        s=s, samples=S, t37=t37, running=torch.ones(b, dtype=torch.bool, device=dev),
+        status=torch.zeros(b, dtype=torch.int8), n_beats=torch.zeros(b, dtype=torch.int64), flow=flow,
+        pressure=torch.zeros_like(flow), mean_outlet_flow=torch.zeros(b, nt, dtype=dt_, device=dev),
+        rel_change=torch.full((b,), math.inf, dtype=torch.float64), converged=torch.zeros(b, dtype=torch.bool),
+        vol37=torch.zeros(b, dtype=torch.float64, device=dev), lam_max=model.max_speed(s) * 1.1,
+        cfl_max=torch.zeros(b, dtype=dt_, device=dev), steps=torch.zeros(b, dtype=torch.int64))
+
+
+def beat(model: ArterialModel, loop: BeatLoop, tol: float, min_beats: int = 2) -> BeatLoop:
+    """One beat of every running member (in place; returns ``loop``).
+
+    Member k takes n_k = m_k S steps of dt_k = T / n_k, m_k = ceil(T lam_k / (CFL S)) from the largest
+    (|u| + c)/dx of its previous beat, and records the sites every m_k steps. At the end of the beat:
+    the beat-mean outlet flows (exact step sums), the statuses (NONFINITE, OUT_OF_RANGE for an area
+    <= 0, SOLVER_FAILURE for a node-balance residual above :data:`NEWTON_TOL`), the relative change of
+    Q and p at every outlet against the previous beat (:func:`_rel_change`); a member is frozen once
+    the change is below ``tol`` after at least ``min_beats`` beats (``tol = 0``: never) or it failed.
+    """
+    b, S, T, dev, dt_ = model.members, loop.samples, model.period, model.device, model.dtype
+    nt, t37 = model.net.terminals.numel(), loop.t37
+    s, running, flow, pres = loop.s, loop.running, loop.flow, loop.pressure
+    lam = torch.nan_to_num(loop.lam_max, nan=1.0, posinf=1.0).clamp_min(1e-12).cpu().double()
+    m = torch.ceil(T * lam / (model.cfl * S)).to(torch.int64).clamp_min(1)  # steps per sample
+    loop.steps = torch.where(running.cpu(), m * S, loop.steps)
+    dt = (T / (m * S).double()).to(dtype=dt_, device=dev).view(b, 1)
+    m_list, run_list = m.tolist(), running.cpu().tolist()
+    n_max = max(mi * S for mi, r in zip(m_list, run_list) if r)
+    uniform = all(r for r in run_list) and len(set(m_list)) == 1
+    n_own = (m * S).to(dev)
+    old_flow, old_pres = flow.clone(), pres.clone()
+    vol_out = torch.zeros(b, nt, dtype=dt_, device=dev)
+    lam_beat = torch.zeros(b, dtype=dt_, device=dev)
+    res_beat = torch.zeros(b, dtype=dt_, device=dev)
+    t0 = loop.beat * T
+    for j in range(n_max):
+        rec = [k for k in range(b) if run_list[k] and j % m_list[k] == 0 and j < m_list[k] * S]
+        if rec:
+            q_s, p_s = model.sites(s)
+            lam_s = model.max_speed(s)
             if uniform:
-                s = new
-                vol_out += dt * q_term
-                vol37 += (dt[:, 0] * q_term[:, t37]).double()
+                flow[..., j // m_list[0]], pres[..., j // m_list[0]] = q_s, p_s
+                lam_beat = torch.maximum(lam_beat, lam_s)
             else:
-                act = running & (j < n_own)
-                s = new.where(act, s)
-                w = dt * act.view(b, 1)
-                vol_out += w * q_term
-                vol37 += (w[:, 0] * q_term[:, t37]).double()
-        # end of beat: bookkeeping per running member
-        was = running.cpu()
-        mean_out = torch.where(running.view(b, 1), vol_out / T, mean_out)
-        cfl_max = torch.where(running, torch.maximum(cfl_max, lam_beat * dt[:, 0]), cfl_max)
-        lam_max = torch.where(running, lam_beat * 1.02, lam_max)
-        n_beats = torch.where(was, n_beats + 1, n_beats)
-        a_real = s.u[:, 0][:, model.grid.real.to(dev)]
-        finite = torch.isfinite(s.u).flatten(1).all(1) & torch.isfinite(s.pc).all(1)
-        bad = (~finite).cpu() & was
-        neg = (a_real.amin(1) <= 0).cpu() & was & ~bad
-        status = torch.where(bad, torch.tensor(st.NONFINITE, dtype=torch.int8), status)
-        status = torch.where(neg, torch.tensor(st.OUT_OF_RANGE, dtype=torch.int8), status)
-        fail = (res_beat > NEWTON_TOL.get(dt_, 1e-2)).cpu() & was & ~bad & ~neg
-        status = torch.where(fail, torch.tensor(st.SOLVER_FAILURE, dtype=torch.int8), status)
-        tv = model.net.terminals.to(dev)
-        r = _rel_change(torch.stack([flow[:, tv, 2], pres[:, tv, 2]], 1),
-                        torch.stack([old_flow[:, tv, 2], old_pres[:, tv, 2]], 1)).cpu().double()
-        r = torch.where(torch.isfinite(r), r, torch.full_like(r, math.inf))
-        rel = torch.where(was, r, rel)
-        history.append(torch.where(was, r, torch.full_like(r, math.nan)))
-        done = was & (rel < tol) & (n_beats >= min_beats)
-        converged |= done
-        running = running & ~(done | bad | neg | fail).to(dev)
-        bar.set_postfix(rel_change=f"{float(rel[was].max()) if bool(was.any()) else 0:.2e}")
-        if not bool(running.any()):
-            break
-    t_total = n_beats.to(torch.float64) * T
+                for k in rec:
+                    flow[k, ..., j // m_list[k]], pres[k, ..., j // m_list[k]] = q_s[k], p_s[k]
+                    lam_beat[k] = torch.maximum(lam_beat[k], lam_s[k])
+        t_half = t0 + (j + 0.5) * dt[:, 0]
+        new, fl = model.step(s, t_half, dt)
+        q_term = fl.q_term
+        if rec:  # node balance of this solve, relative to the member's largest end flow
+            res = model.coupling.residual(new.star[:, 1], new.p_node, fl.q0, fl.q1).abs().amax(1)
+            res = res / new.star[:, 1].abs().amax(1).clamp_min(1e-30)
+            res_beat[rec] = torch.maximum(res_beat[rec], res[rec])
+        if uniform:
+            s = new
+            vol_out += dt * q_term
+            loop.vol37 += (dt[:, 0] * q_term[:, t37]).double()
+        else:
+            act = running & (j < n_own)
+            s = new.where(act, s)
+            w = dt * act.view(b, 1)
+            vol_out += w * q_term
+            loop.vol37 += (w[:, 0] * q_term[:, t37]).double()
+    # end of beat: bookkeeping per running member
+    loop.s = s
+    was = running.cpu()
+    loop.mean_outlet_flow = torch.where(running.view(b, 1), vol_out / T, loop.mean_outlet_flow)
+    loop.cfl_max = torch.where(running, torch.maximum(loop.cfl_max, lam_beat * dt[:, 0]), loop.cfl_max)
+    loop.lam_max = torch.where(running, lam_beat * 1.02, loop.lam_max)
+    loop.n_beats = torch.where(was, loop.n_beats + 1, loop.n_beats)
+    a_real = s.u[:, 0][:, model.grid.real.to(dev)]
+    finite = torch.isfinite(s.u).flatten(1).all(1) & torch.isfinite(s.pc).all(1)
+    bad = (~finite).cpu() & was
+    neg = (a_real.amin(1) <= 0).cpu() & was & ~bad
+    status = torch.where(bad, torch.tensor(st.NONFINITE, dtype=torch.int8), loop.status)
+    status = torch.where(neg, torch.tensor(st.OUT_OF_RANGE, dtype=torch.int8), status)
+    fail = (res_beat > NEWTON_TOL.get(dt_, 1e-2)).cpu() & was & ~bad & ~neg
+    loop.status = torch.where(fail, torch.tensor(st.SOLVER_FAILURE, dtype=torch.int8), status)
+    tv = model.net.terminals.to(dev)
+    r = _rel_change(torch.stack([flow[:, tv, 2], pres[:, tv, 2]], 1),
+                    torch.stack([old_flow[:, tv, 2], old_pres[:, tv, 2]], 1)).cpu().double()
+    r = torch.where(torch.isfinite(r), r, torch.full_like(r, math.inf))
+    loop.rel_change = torch.where(was, r, loop.rel_change)
+    loop.history.append(torch.where(was, r, torch.full_like(r, math.nan)))
+    done = was & (loop.rel_change < tol) & (loop.n_beats >= min_beats)
+    loop.converged |= done
+    loop.running = running & ~(done | bad | neg | fail).to(dev)
+    loop.beat += 1
+    return loop
+
+
+def result(model: ArterialModel, loop: BeatLoop) -> ArterialResult:
+    """The last beat of every member and its bookkeeping (see :class:`ArterialResult`)."""
+    S, T = loop.samples, model.period
+    t_total = loop.n_beats.to(torch.float64) * T
     return ArterialResult(
-        time=np.arange(S) * T / S, flow=flow, pressure=pres, outlet_vessels=(model.net.terminals + 1).numpy(),
-        mean_outlet_flow=mean_out, q0_vessel37=mean_out[:, t37], q0_vessel37_from_start=vol37.cpu() / t_total,
-        beats=n_beats, converged=converged, rel_change=rel, status=status, steps_per_beat=steps,
-        cfl_max=cfl_max.cpu(), history=history)
+        time=np.arange(S) * T / S, flow=loop.flow, pressure=loop.pressure,
+        outlet_vessels=(model.net.terminals + 1).numpy(), mean_outlet_flow=loop.mean_outlet_flow,
+        q0_vessel37=loop.mean_outlet_flow[:, loop.t37], q0_vessel37_from_start=loop.vol37.cpu() / t_total,
+        beats=loop.n_beats, converged=loop.converged, rel_change=loop.rel_change, status=loop.status,
+        steps_per_beat=loop.steps, cfl_max=loop.cfl_max.cpu(), history=loop.history)
+
+
+def run(model: ArterialModel, beats: int, tol: float, init: str = "steady", samples_per_beat: int = 100,
+        min_beats: int = 2, progress: bool = False) -> ArterialResult:
+    """The beat loop of :func:`simulate` on an assembled model: :func:`beat` until no member runs or
+    ``beats`` beats."""
+    loop = start(model, init, samples_per_beat)
+    bar = tqdm(range(beats), desc="arterial beats", unit="beat", disable=not progress)
+    for _ in bar:
+        was = loop.running.cpu()
+        beat(model, loop, tol, min_beats)
+        bar.set_postfix(rel_change=f"{float(loop.rel_change[was].max()) if bool(was.any()) else 0:.2e}")
+        if not bool(loop.running.any()):
+            break
+    return result(model, loop)

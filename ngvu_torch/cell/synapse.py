@@ -17,13 +17,17 @@ One step of length dt (first-order splitting, all rates from the step-start stat
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
+from types import SimpleNamespace
+from typing import get_type_hints
 
 import torch
 
 from ..errors import ConfigError
-from ..integrate import rng, status
+from ..integrate import rng, splitting, status
 from ..integrate.gates import exp_step
+from ..models import DriverBase
 from ..state import Rows, StateSchema, prefixed
 from . import astrocyte, gliotransmission, neuron, postsynaptic, release, stimulus
 
@@ -38,63 +42,122 @@ SCHEMA = StateSchema(
 )
 
 
+class ReleaseLaw(StrEnum):
+    """How a release moves vesicle resources R -> E (:func:`ngvu_torch.cell.release.release_events`)."""
+
+    RATE = "rate"  # paper: each fused vesicle moves u_vesicle R at once, rates independent of dt
+    AUTHORS_STEP = "seed_step"  # authors' code: f_r held for one step, Poisson mean per 0.01-ms step
+
+
+class BoutonIP3Drive(StrEnum):
+    """The glutamate that drives bouton IP3 production."""
+
+    EXTRASYNAPTIC = "extrasynaptic"  # paper: astrocytic (extra-synaptic) Glu in both boutons
+    CLEFT = "cleft"  # authors' code: own cleft Glu (Glu bouton only), cleft GABA in both
+
+
+class NoiseForm(StrEnum):
+    """Variance of the astrocytic IP3R gate noise (:func:`ngvu_torch.cell.astrocyte.ip3r_noise`)."""
+
+    SUM = "sum"  # Shuai & Jung 2002, paper: (alpha (1 - h) + beta h)/N_IP3, h kept in [0, 1]
+    AUTHORS_ABS = "seed"  # authors' code: |alpha (1 - h) - beta h|/N_IP3, |h| in J_chan, no clipping
+
+
+class PostsynapticForm(StrEnum):
+    """Post-synaptic currents (:func:`ngvu_torch.cell.postsynaptic.currents`)."""
+
+    RECEPTOR = "receptor"  # paper: receptor-gated g m (V_post - E), Jahr-Stevens Mg block
+    AUTHORS_CODED = "seed_coded"  # authors' code: bouton voltages and the GABA bouton's Na gate m
+
+
 @dataclass(frozen=True)
 class SynapseOptions:
-    """Structural choices that distinguish the presets (docs/synapse.md lists each difference)."""
+    """Structural choices that distinguish the presets (docs/synapse.md lists each difference).
 
-    release_law: str = "rate"  # "rate" (paper) | "seed_step" (authors' code)
-    bouton_ip3_drive: str = "extrasynaptic"  # "extrasynaptic" (paper: astrocytic Glu) | "cleft"
-    noise_form: str = "sum"  # "sum" (Shuai & Jung, paper) | "seed" (|drift|, authors' code)
-    postsynaptic: str = "receptor"  # "receptor" (paper) | "seed_coded"
+    Strings are accepted for the enum options and stored as the enum (its value is the string written
+    to output configs); an unknown value, a non-bool switch or a step that is not a positive number is a
+    :class:`ngvu_torch.errors.ConfigError`.
+    """
+
+    release_law: ReleaseLaw = ReleaseLaw.RATE
+    bouton_ip3_drive: BoutonIP3Drive = BoutonIP3Drive.EXTRASYNAPTIC
+    noise_form: NoiseForm = NoiseForm.SUM
+    postsynaptic: PostsynapticForm = PostsynapticForm.RECEPTOR
     noise: bool = True  # IP3R Langevin noise
     events: bool = True  # stochastic sensors and spontaneous release
-    default_dt_ms: float = 0.02
+    default_dt_ms: float = 0.02  # ms, the step when the run names none
+
+    def __post_init__(self):
+        for name, kind in _OPTION_KINDS.items():
+            value = getattr(self, name)
+            if kind is bool:
+                if not isinstance(value, bool):
+                    raise ConfigError(f"synapse option {name} = {value!r}; allowed: True, False")
+            elif kind is float:
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                        math.isfinite(value) and value > 0):
+                    raise ConfigError(f"synapse option {name} = {value!r}; allowed: a finite number > 0 (ms)")
+                object.__setattr__(self, name, float(value))
+            else:
+                try:
+                    object.__setattr__(self, name, kind(value))
+                except (ValueError, TypeError):
+                    raise ConfigError(f"synapse option {name} = {value!r}; allowed: "
+                                      f"{', '.join(m.value for m in kind)}") from None
 
     @property
-    def seed(self) -> bool:
-        return self.release_law == "seed_step"
+    def authors_code(self) -> bool:
+        """True for the authors'-code release law (the ``seed`` preset): the authors' initial state, and
+        the unit passes them end-of-window values."""
+        return self.release_law is ReleaseLaw.AUTHORS_STEP
 
+
+_OPTION_KINDS = get_type_hints(SynapseOptions)  # option name -> its enum, bool or float
 
 PRESET_OPTIONS = {
     "paper": SynapseOptions(),
-    "seed": SynapseOptions("seed_step", "cleft", "seed", "seed_coded", default_dt_ms=0.01),
+    "seed": SynapseOptions(ReleaseLaw.AUTHORS_STEP, BoutonIP3Drive.CLEFT, NoiseForm.AUTHORS_ABS,
+                           PostsynapticForm.AUTHORS_CODED, default_dt_ms=release.AUTHORS_DT_MS),
 }
 PRESET_OPTIONS["dormanns2015"] = PRESET_OPTIONS["paper"]
 PRESET_OPTIONS["dormanns2016"] = PRESET_OPTIONS["paper"]
 
-# Initial values. "seed": the authors' InitCond/driver (seed_ngvu_initial_conditions.toml); "paper"
-# starts the membranes at rest (-70 mV, gates at their fixed points), the cleft empty and the release
-# clocks long expired; everything else as the authors' code.
-_COMMON_INIT = {
-    "c": 100.0, "cer": 1.3e6, "ip3": 160.0, "q": 0.22, "R": 1.0, "E": 0.0, "x1": 1.0, "x2": 1.0,
+# Initial values. Paper: the membranes at rest (neuron.V_REST, every bouton gate at its fixed point for
+# the given parameters), the cleft empty and the release clocks long expired; everything else as the
+# authors' code. Authors' code (``seed``): their InitCond/driver (seed_ngvu_initial_conditions.toml).
+_BOUTON_INIT = {"c": 100.0, "cer": 1.3e6, "ip3": 160.0, "q": 0.22, "R": 1.0, "E": 0.0, "x1": 1.0, "x2": 1.0}
+_ASTRO_POST_INIT = {
     "astro_ca": 100.0, "astro_ip3": 160.0, "astro_h": 0.5, "astro_o1": 0.48, "astro_o2": 0.2,
     "astro_o3": 5e-4, "astro_glu_R": 1.0, "astro_glu_E": 0.0, "astro_gaba_R": 1.0, "astro_gaba_E": 0.0,
     "post_m_ampa": 0.0, "post_m_nmda": 0.0, "post_r_gabaa": 0.0, "post_r_gabab": 0.0,
 }
-V_SEED0 = -59.94  # mV, the authors' initial V of both boutons and of the spine
+V_AUTHORS_INIT = -59.94  # mV, the authors' initial V of both boutons and of the spine (both presets' spine)
+AUTHORS_TRANSMITTER_INIT = 1e-3  # mM, the authors' initial cleft and astrocytic Glu and GABA
+_AUTHORS_BOUTON_INIT = {"v": V_AUTHORS_INIT, "m": 0.1, "h": 0.6, "n": 0.3, "mc": 0.0,
+                        "cleft": AUTHORS_TRANSMITTER_INIT}
+_AUTHORS_T_SINCE = {"glu": -1000.0, "gaba": 0.0}  # ms, t - t_last at t = 0: t_last = 1000 ms (Glu), 0 (GABA)
 
 
-def initial_values(preset_seed: bool) -> dict[str, float]:
-    """Initial value of every state row (floats)."""
+def initial_values(authors_code: bool, neuron_params) -> dict:
+    """Initial value of every state row: floats, or tensors (0-d, or ``[batch]`` where ``neuron_params``
+    holds per-column values).
+
+    ``neuron_params``: the ``neuron`` parameters by short name (attribute access; floats or float64
+    ``[batch]`` tensors, see :meth:`Synapse.init_state`). ``authors_code``: the authors' initial state;
+    otherwise the bouton membranes start at :data:`neuron.V_REST` with every gate (HH m, h, n and the
+    N-type m_c) at its fixed point there for these parameters (:func:`neuron.gate_fixed_points`).
+    """
+    if authors_code:
+        bouton = _AUTHORS_BOUTON_INIT
+    else:
+        v_rest = torch.tensor(neuron.V_REST, dtype=torch.float64)
+        bouton = {"v": neuron.V_REST, **neuron.gate_fixed_points(v_rest, neuron_params), "cleft": 0.0}
     out = {}
     for tr in ("glu", "gaba"):
-        for k in ("c", "cer", "ip3", "q", "R", "E", "x1", "x2"):
-            out[f"{tr}_{k}"] = _COMMON_INIT[k]
-        if preset_seed:
-            out.update({f"{tr}_v": V_SEED0, f"{tr}_m": 0.1, f"{tr}_h": 0.6, f"{tr}_n": 0.3, f"{tr}_mc": 0.0,
-                        f"{tr}_cleft": 1e-3})
-        else:
-            m, h, n = (float(x) for x in neuron.hh_steady(torch.tensor(-70.0, dtype=torch.float64)))
-            mc = 1.0 / (1.0 + math.exp((-17.0 + 70.0) / 8.4))
-            out.update({f"{tr}_v": -70.0, f"{tr}_m": m, f"{tr}_h": h, f"{tr}_n": n, f"{tr}_mc": mc,
-                        f"{tr}_cleft": 0.0})
-    out["glu_t_since"] = -1000.0 if preset_seed else 1e6  # authors: t_last = 1000 ms (Glu), 0 (GABA)
-    out["gaba_t_since"] = 0.0 if preset_seed else 1e6
-    out.update({k: v for k, v in _COMMON_INIT.items() if k.startswith(("astro_", "post_"))})
-    out["astro_glu"] = 1e-3 if preset_seed else 0.0
-    out["astro_gaba"] = 1e-3 if preset_seed else 0.0
-    out["post_v"] = V_SEED0
-    return out
+        out |= {f"{tr}_{k}": v for k, v in (_BOUTON_INIT | bouton).items()}
+        out[f"{tr}_t_since"] = _AUTHORS_T_SINCE[tr] if authors_code else release.T_SINCE_MAX
+    transmitter = AUTHORS_TRANSMITTER_INIT if authors_code else 0.0
+    return out | _ASTRO_POST_INIT | {"astro_glu": transmitter, "astro_gaba": transmitter, "post_v": V_AUTHORS_INIT}
 
 
 def _transmitter(P, tr: str) -> dict:
@@ -130,8 +193,18 @@ class Synapse:
         """``[n_param, 1]`` shared or ``[n_param, batch]`` with ``per_batch`` columns (dotted name -> [batch])."""
         return self.params.table(self.param_names, batch, per_batch, dtype=dtype, device=device)
 
-    def init_state(self, batch: int, dtype=torch.float64, device="cpu") -> torch.Tensor:
-        return SCHEMA.stack(initial_values(self.options.seed), batch, dtype=dtype, device=device)
+    def init_state(self, batch: int, dtype=torch.float64, device="cpu", per_batch=None) -> torch.Tensor:
+        """Initial ``[n_state, batch]`` state (:func:`initial_values`) for the ``neuron`` parameters of
+        :attr:`params`; ``per_batch`` as for :meth:`param_table` (dotted name -> ``[batch]`` values): a
+        per-column neuron value (e.g. a sampled ``neuron.v_half``) puts that column's gates at their own
+        fixed points."""
+        values = self.params.values("neuron")
+        for name, v in (per_batch or {}).items():
+            sub, short = name.split(".", 1)
+            if sub == "neuron":
+                values[short] = torch.as_tensor(v, dtype=torch.float64)
+        return SCHEMA.stack(initial_values(self.options.authors_code, SimpleNamespace(**values)), batch,
+                            dtype=dtype, device=device)
 
     # ---- equations ----------------------------------------------------------------------------
     def _blocks(self, y, p):
@@ -144,7 +217,7 @@ class Synapse:
         """Post-synaptic receptor currents (nA) at state ``y``."""
         P, s = self._blocks(y, p)
         return postsynaptic.currents(s("post_"), P("postsynaptic"), s("glu_").v, s("gaba_").m,
-                                     self.options.postsynaptic == "seed_coded")
+                                     self.options.postsynaptic is PostsynapticForm.AUTHORS_CODED)
 
     @staticmethod
     def _membrane_inputs(t, P, s, y) -> dict:
@@ -177,7 +250,7 @@ class Synapse:
         glu, gaba, astro, post = s("glu_"), s("gaba_"), s("astro_"), s("post_")
         membrane_in = membrane_in or self._membrane_inputs(t, P, s, y)
         zero = torch.zeros_like(glu.v)
-        if o.bouton_ip3_drive == "cleft":  # authors: own cleft Glu (Glu bouton only), cleft GABA in both
+        if o.bouton_ip3_drive is BoutonIP3Drive.CLEFT:  # authors: own cleft Glu (Glu bouton only), cleft GABA in both
             drives = {"glu": (glu.cleft, gaba.cleft), "gaba": (zero, gaba.cleft)}
         else:  # paper: extra-synaptic (astrocytic) Glu in both boutons
             drives = {"glu": (astro.glu, gaba.cleft), "gaba": (astro.glu, gaba.cleft)}
@@ -187,10 +260,10 @@ class Synapse:
             d = neuron.bouton_drift(st, Pn, i_app, drives[tr][0], drives[tr][1], eg, ege)
             d.update(release.recycling_drift(st, _transmitter(Pr, tr), zero if f_r is None else f_r))
             terms.update({f"{tr}_{k}": v for k, v in d.items()})
-        d = astrocyte.astrocyte_drift(astro, Pa, glu.cleft, gaba.cleft, abs_h=o.noise_form == "seed")
+        d = astrocyte.astrocyte_drift(astro, Pa, glu.cleft, gaba.cleft, abs_h=o.noise_form is NoiseForm.AUTHORS_ABS)
         d.update(gliotransmission.gliotransmission_drift(astro, astro.ca, Pg))
         terms.update({f"astro_{k}": v for k, v in d.items()})
-        i_syn = postsynaptic.currents(post, Ps, glu.v, gaba.m, o.postsynaptic == "seed_coded")
+        i_syn = postsynaptic.currents(post, Ps, glu.v, gaba.m, o.postsynaptic is PostsynapticForm.AUTHORS_CODED)
         d = postsynaptic.spine_drift(post, Ps, glu.cleft, gaba.cleft, astro.gaba, i_syn)
         terms.update({f"post_{k}": v for k, v in d.items()})
         return terms
@@ -220,10 +293,11 @@ class Synapse:
             R = _transmitter(Pr, tr)
             if o.events:
                 x1, x2, t_since, f, jump, n = release.release_events(
-                    st, st.c, st.v, dt, u[3 * j], u[3 * j + 1], u[3 * j + 2], R, o.seed, Pr.v_thresh)
+                    st, st.c, st.v, dt, u[3 * j], u[3 * j + 1], u[3 * j + 2], R,
+                    o.release_law is ReleaseLaw.AUTHORS_STEP, Pr.v_thresh)
             else:
                 x1, x2, f, jump, n = st.x1, st.x2, None, None, torch.zeros_like(st.c)
-                t_since = torch.clamp(st.t_since + dt, max=1e6)
+                t_since = torch.clamp(st.t_since + dt, max=release.T_SINCE_MAX)
             new_rows.update({f"{tr}_x1": x1, f"{tr}_x2": x2, f"{tr}_t_since": t_since})
             f_r[tr], jumps[tr], events[tr] = f, jump, (n > 0).to(y.dtype)
         membrane_in = self._membrane_inputs(t, P, s, y)
@@ -246,8 +320,9 @@ class Synapse:
         if o.noise:
             ih = self.idx["astro_h"]
             xi = rng.box_muller(u[6], u[7])
-            h = rows[ih] + astrocyte.ip3r_noise(s("astro_"), P("astrocyte"), xi, dt, o.noise_form == "seed")
-            rows[ih] = h if o.noise_form == "seed" else h.clamp(0.0, 1.0)
+            authors_form = o.noise_form is NoiseForm.AUTHORS_ABS
+            h = rows[ih] + astrocyte.ip3r_noise(s("astro_"), P("astrocyte"), xi, dt, authors_form)
+            rows[ih] = h if authors_form else h.clamp(0.0, 1.0)
         y_new = torch.stack(rows)
         new_code = status.check_state(y_new, lo, hi)
         code = torch.where(code == 0, new_code, code)
@@ -265,10 +340,12 @@ class Synapse:
         key = (self.options, dt, self.param_names, compile)
         if key not in _STEPPERS:
             _STEPPERS[key] = Stepper(
-                lambda y, p, t, k, keys, code, lo, hi: self.step(y, p, t, k, keys, dt, code, lo, hi), dt, compile)
+                lambda y, p, t, k, keys, code, lo, hi: self.step(y, p, t, k, keys, dt, code, lo, hi), dt, compile,
+                sums=STEP_SUMS)
         return _STEPPERS[key]
 
-    def check_dt(self, dt: float):
+    @staticmethod
+    def check_dt(dt: float):
         """Reject steps above the stability/accuracy limit of the explicit parts."""
         limit = 0.05
         if not (0 < dt <= limit):
@@ -277,8 +354,13 @@ class Synapse:
 
 
 def options_for(preset: str, **changes) -> SynapseOptions:
+    """The options of ``preset`` with ``changes`` (option name -> value, checked by name and value)."""
     if preset not in PRESET_OPTIONS:
         raise ConfigError(f"unknown preset {preset!r}; allowed: {', '.join(PRESET_OPTIONS)}")
+    unknown = [k for k in changes if k not in _OPTION_KINDS]
+    if unknown:
+        raise ConfigError(f"unknown synapse option(s) {', '.join(map(repr, unknown))}; allowed: "
+                          f"{', '.join(_OPTION_KINDS)}")
     return replace(PRESET_OPTIONS[preset], **changes)
 
 
@@ -304,6 +386,9 @@ VARIABLES = {
     "release_events_gaba": ("1", "GABA release events per record interval"),
 }
 EVENT_VARIABLES = ("release_events_glu", "release_events_gaba")
+# the outputs of :meth:`Synapse.step` after (y, code), summed per interval by the stepper: release events,
+# and astrocytic Ca (nM) and cleft Glu (mM) summed over the steps (the unit's window means)
+STEP_SUMS = EVENT_VARIABLES + ("ca_astro_sum", "glu_cleft_sum")
 _ROWS = {"v_pre_glu": ("glu_v", 1.0), "v_pre_gaba": ("gaba_v", 1.0), "ca_bouton_glu": ("glu_c", 1e-3),
          "ca_bouton_gaba": ("gaba_c", 1e-3), "ip3_bouton_glu": ("glu_ip3", 1e-3),
          "ip3_bouton_gaba": ("gaba_ip3", 1e-3), "ca_er_glu": ("glu_cer", 1e-3), "ca_er_gaba": ("gaba_cer", 1e-3),
@@ -337,61 +422,105 @@ def batch_columns(request, n_batch: int) -> dict[str, torch.Tensor]:
     return cols
 
 
-def steps_for(duration_s: float, dt_ms: float, record_dt_ms: float) -> tuple[int, int]:
-    """``(n_steps, record_every)`` with validation of the time grid."""
-    if not duration_s > 0:
-        raise ConfigError(f"--duration {duration_s}: must be > 0 s")
-    ratio = record_dt_ms / dt_ms
-    if record_dt_ms <= 0 or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
-        raise ConfigError(f"--record-dt {record_dt_ms} ms must be a positive multiple of --dt {dt_ms} ms")
-    n_steps = int(round(duration_s * 1e3 / dt_ms))
-    every = int(round(ratio))
-    if n_steps < every:
-        raise ConfigError(f"--duration {duration_s} s is shorter than one record interval ({record_dt_ms} ms)")
-    return n_steps - n_steps % every, every
+@dataclass
+class SynapseState:
+    """A batch of synapses in flight: the padded ``[n_state, width]`` state and its step counter ``k``,
+    status codes, and the named sums of the last :meth:`SynapseModel.advance` (:data:`STEP_SUMS`)."""
+
+    syn: Synapse
+    stepper: object
+    y: torch.Tensor
+    p: torch.Tensor
+    keys: torch.Tensor
+    lo: torch.Tensor
+    hi: torch.Tensor
+    code: torch.Tensor  # int8 [width]
+    k: torch.Tensor  # int64 0-d, steps taken
+    members: int
+    n_units: int
+    sums: dict = field(default_factory=dict)
+
+    @property
+    def batch(self) -> int:
+        return self.members * self.n_units
+
+    @property
+    def time_s(self) -> float:
+        return int(self.k) * self.stepper.dt * 1e-3
 
 
-class SynapseModel:
-    """The quadripartite synapse behind :class:`ngvu_torch.models.BatchModel`."""
+def steps_in(duration_s: float, dt_ms: float, what: str = "synapse step") -> int:
+    """Whole number of steps of ``dt_ms`` in ``duration_s`` (ConfigError if it is not a multiple)."""
+    n = round(duration_s * 1e3 / dt_ms)
+    if n < 1 or abs(n * dt_ms - duration_s * 1e3) > 1e-9 * max(1.0, duration_s * 1e3):
+        raise ConfigError(f"duration {duration_s:g} s is not a positive multiple of the {what} {dt_ms:g} ms")
+    return n
+
+
+class SynapseModel(DriverBase):
+    """The quadripartite synapse as a driver (:mod:`ngvu_torch.models`), model name ``synapse``."""
 
     name = "synapse"
+    axis = "unit"
     submodels = SUBMODELS
     presets = ("paper", "seed")
     variables = VARIABLES
+    record_dt_ms = 1.0
+    grain_name = "--dt"
 
     def build(self, params, **option_changes) -> Synapse:
         return Synapse(params, options_for(params.preset, **option_changes))
 
-    def run(self, params, request, compile: bool = False, **option_changes):
-        from ..models import RunResult
-        from ..integrate import splitting
+    def parse_options(self, options: dict) -> dict:
+        """Synapse options (:class:`SynapseOptions` fields, e.g. ``noise=False``), checked by name and value."""
+        options_for("paper", **options)
+        return dict(options)
 
-        syn = self.build(params, **option_changes)
-        dt = request.dt_ms or syn.options.default_dt_ms
-        syn.check_dt(dt)
-        unknown = [n for n in request.record if n not in VARIABLES]
-        if unknown:
-            raise ConfigError(f"unknown recorded variable(s) {unknown}; allowed: {', '.join(VARIABLES)}")
-        n_steps, every = steps_for(request.duration_s, dt, request.record_dt_ms)
-        members = request.member_ids.numel()
-        batch = members * request.n_units
+    def resolved_options(self, params, request) -> dict:
+        """Every option of the run (the preset's, with the request's changes), as plain values."""
+        return {k: getattr(v, "value", v) for k, v in vars(options_for(params.preset, **request.options)).items()}
+
+    def dt_ms(self, params, request) -> float:
+        dt = request.dt_ms or options_for(params.preset, **request.options).default_dt_ms
+        Synapse.check_dt(dt)
+        return dt
+
+    def grain_ms(self, params, request) -> float:
+        return self.dt_ms(params, request)
+
+    def auto_compile(self, params, request) -> bool:
+        """Compile runs of more than 1e5 synapse steps (the compile costs about a minute cold)."""
+        return request.duration_s * 1e3 / self.dt_ms(params, request) > 100_000
+
+    def init(self, params, request) -> SynapseState:
+        syn = self.build(params, **request.options)
+        dt = self.dt_ms(params, request)
+        members, n_units = request.members, request.n_units
+        batch = members * n_units
         dev, dtype = request.device, request.dtype
-        p = syn.param_table(batch, batch_columns(request, batch) or None, dtype=dtype, device=dev)
-        p = splitting.pad_columns(p, batch)
-        y = splitting.pad_columns(syn.init_state(batch, dtype=dtype, device=dev), batch)
+        cols = {k: v for k, v in batch_columns(request, batch).items() if k in syn.param_names} or None
+        p = splitting.pad_columns(syn.param_table(batch, cols, dtype=dtype, device=dev), batch)
+        y = splitting.pad_columns(syn.init_state(batch, dtype=dtype, device=dev, per_batch=cols), batch)
         keys = splitting.pad_columns(
-            rng.stream_keys(request.seed, request.member_ids.to(dev), request.n_units, N_STREAMS), batch)
+            rng.stream_keys(request.seed, request.member_ids.to(dev), n_units, N_STREAMS), batch)
         lo, hi = SCHEMA.bounds(dtype, dev)
-        stepper = syn.stepper(dt, compile)
-        names = [n for n in request.record if n not in EVENT_VARIABLES]
-        y, code, rec, counts = splitting.run(
-            stepper, y, p, keys, n_steps=n_steps, record_every=every,
-            observe=lambda y, p: observe(syn, y, p, names), lo=lo, hi=hi, n_counts=4,
-            progress=request.progress, desc="synapse")
-        shape = (members, request.n_units, -1)
-        variables = {n: rec[n][:batch].reshape(shape) for n in names}
-        for j, n in enumerate(EVENT_VARIABLES):
-            if n in request.record:
-                variables[n] = counts[j, :batch].reshape(shape)
-        t = torch.arange(1, n_steps // every + 1, dtype=torch.float64) * (every * dt * 1e-3)
-        return RunResult(time_s=t, variables=variables, status=status.per_member(code[:batch], request.n_units))
+        return SynapseState(syn, syn.stepper(dt, request.compile), y, p, keys, lo, hi,
+                            torch.zeros(y.shape[1], dtype=torch.int8, device=dev),
+                            torch.tensor(0, dtype=torch.int64, device=dev), members, n_units)
+
+    def advance(self, state: SynapseState, duration_s: float, inputs=None) -> SynapseState:
+        """Step over ``duration_s`` (a multiple of the step); ``state.sums`` holds the sums of this interval."""
+        self.check_inputs(inputs, state.members, state.n_units)
+        n = steps_in(duration_s, state.stepper.dt)
+        s = state
+        s.y, s.code, s.k, s.sums = s.stepper.interval(s.y, s.code, s.k, n, s.p, s.keys, s.lo, s.hi)
+        return s
+
+    def observe(self, state: SynapseState, names) -> dict[str, torch.Tensor]:
+        shape = (state.members, state.n_units)
+        out = observe(state.syn, state.y, state.p, [n for n in names if n not in EVENT_VARIABLES])
+        out |= {n: state.sums[n] for n in names if n in EVENT_VARIABLES}
+        return {n: out[n][: state.batch].reshape(shape) for n in names}
+
+    def status(self, state: SynapseState) -> torch.Tensor:
+        return status.per_member(state.code[: state.batch], state.n_units)

@@ -1,9 +1,10 @@
 """The full 0D NGVU unit: the quadripartite synapse composed with the vascular block (Hermann et al.
-Sec. 3.4, "Integration of Synapse and Vascular Components"), multirate, batched over members x units.
+Sec. 3.4, "Integration of Synapse and Vascular Components"), multirate, batched over members x units;
+and the vascular block alone under the Dormanns protocols. Both are drivers (:mod:`ngvu_torch.models`).
 
 The synapse steps at its own dt (0.02 ms paper, 0.01 ms seed) through exchange windows of
-``slow_dt_ms`` (50 ms); at each window end the vascular block takes one stiff ROS2 step of that length
-with the synapse's outputs over the window:
+:data:`SLOW_DT_MS` (50 ms); at each window end the vascular block takes one stiff ROS2 step of that
+length with the synapse's outputs over the window:
 
   * astrocytic Ca (uM) -> the SMC SR uptake (paper) or the cross-bridge rates K1 = K6 (seed),
   * cleft glutamate (mM) -> NMDA / nNOS / NO,
@@ -11,140 +12,223 @@ with the synapse's outputs over the window:
 ``paper`` passes the means over the window (integrated from every synapse step, so a 1-ms release
 transient counts with its real weight); ``seed`` passes the values at the window end, as the authors'
 code does (its aliasing of 1-ms glutamate transients sampled every 50 ms). The vascular inputs of the
-network (transmural pressure, wall shear stress) are per-unit tensors with constant defaults until
-the coupled loop supplies them. ``dormanns2015``/``dormanns2016`` run the vascular block alone under
-the K+ (and glutamate) protocols of those papers.
+network (transmural pressure ``p_transmural``, wall shear stress ``wss``, both Pa) are per-unit
+inputs of :meth:`UnitModel.advance`, held over the interval; without them they keep their initial
+values (the request's, else the block's defaults). ``vascular`` (:class:`VascularModel`) runs the
+block alone under the K+ (and glutamate) protocols of Dormanns et al. 2015 and 2016.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import torch
-from tqdm.auto import tqdm
 
 from ..errors import ConfigError
-from ..integrate import rng, splitting
 from ..integrate import status as st
+from ..models import DriverBase, Observable
 from . import synapse as syn_mod
 from . import vascular as vas_mod
 
 SUBMODELS = syn_mod.SUBMODELS + vas_mod.SUBMODELS
 VARIABLES = syn_mod.VARIABLES | vas_mod.OBSERVABLES
 SLOW_DT_MS = 50.0  # exchange window (authors' code: 0.05 s)
+SLOW_DT_S = SLOW_DT_MS * 1e-3
+DEFAULT_RADIUS_UM = 4.5  # vessel 1 of brain99, the paper's 0D figures
+NETWORK_INPUTS = {"p_transmural": Observable("Pa", "transmural pressure"),
+                  "wss": Observable("Pa", "wall shear stress")}
+INPUTS = {"radius_um": Observable("um", "initial (segment) radius")} | NETWORK_INPUTS
+PROTOCOLS = {"dormanns2015": 2015, "dormanns2016": 2016}  # vascular-only preset -> Dormanns protocol year
 
 
-def _per_unit(value, members: int, n_units: int, dtype, device, name: str) -> torch.Tensor:
-    """A scalar, ``[n_units]`` or ``[members, n_units]`` input as a ``[members * n_units]`` vector."""
-    t = torch.as_tensor(value, dtype=dtype, device=device)
-    if t.dim() == 0:
-        t = t.expand(members, n_units)
-    elif t.dim() == 1 and t.numel() == n_units:
-        t = t.expand(members, n_units)
-    if tuple(t.shape) != (members, n_units):
-        raise ConfigError(f"input {name}: shape {tuple(t.shape)} does not fit {members} members x {n_units} units")
-    return t.reshape(-1)
+@dataclass
+class VascularState:
+    """The vascular block in flight: state ``[n_state, batch]``, parameters, held network inputs, codes."""
+
+    vas: vas_mod.Vascular
+    y: torch.Tensor
+    p: torch.Tensor
+    net_inputs: dict
+    code: torch.Tensor  # int8 [batch]
+    members: int
+    n_units: int
+    windows: int = 0  # exchange windows taken
+    protocol: vas_mod.DormannsProtocol | None = None  # the vascular-only stimulus
+
+    @property
+    def time_s(self) -> float:
+        return self.windows * SLOW_DT_S
 
 
-class UnitModel:
-    """The full unit behind :class:`ngvu_torch.models.BatchModel` (model name ``unit``).
+def _vascular_state(params, request, preset: str, compile_rhs: bool) -> VascularState:
+    members, n_units = request.members, request.n_units
+    batch = members * n_units
+    dev, dtype = request.device, request.dtype
+    vas = vas_mod.Vascular(params, preset)
+    inputs = {k: v.to(dtype=dtype, device=dev).reshape(-1) for k, v in request.inputs.items()}
+    radius = inputs.pop("radius_um", torch.full((batch,), DEFAULT_RADIUS_UM, dtype=dtype, device=dev))
+    cols = syn_mod.batch_columns(request, batch)
+    pv = vas.param_table(batch, {k: v for k, v in cols.items() if k in vas.param_names} or None,
+                         dtype=dtype, device=dev)
+    yv = vas.init_state(pv, radius, inputs or None)
+    if compile_rhs:
+        vas.compile()
+    return VascularState(vas, yv, pv, inputs, torch.zeros(batch, dtype=torch.int8, device=dev), members, n_units)
 
-    ``RunRequest.inputs`` may hold ``radius_um`` (initial / segment radius, default 4.5 um),
-    ``p_transmural`` (Pa) and ``wss`` (Pa), each scalar, ``[n_units]`` or ``[members, n_units]``.
-    """
+
+def _windows(duration_s: float) -> int:
+    return syn_mod.steps_in(duration_s, SLOW_DT_MS, "vascular exchange step")
+
+
+class _CellDriver(DriverBase):
+    axis = "unit"
+    inputs = INPUTS
+    record_dt_ms = SLOW_DT_MS
+    grain_name = "the vascular exchange step"
+
+    def grain_ms(self, params, request) -> float:
+        return SLOW_DT_MS
+
+    def layout(self, n_units, network, inputs):
+        """``network`` (a Secomb/DGF file or :class:`~ngvu_torch.micro.network.Network`): one unit per segment,
+        its radius the initial radius."""
+        if network is None:
+            return super().layout(n_units, None, inputs)
+        from ..micro.network import Network, read_network
+
+        net = network if isinstance(network, Network) else read_network(network)
+        if n_units is not None and n_units != net.n_segments:
+            raise ConfigError(f"n_units = {n_units!r} but the network has {net.n_segments} segments; give one")
+        if "radius_um" in inputs:
+            raise ConfigError("inputs['radius_um'] and network both give the radii; give one")
+        return net.n_segments, inputs | {"radius_um": torch.as_tensor(net.radii_um, dtype=torch.float64)}, net
+
+    def observe(self, state, names) -> dict[str, torch.Tensor]:
+        s = state.vascular if isinstance(state, UnitState) else state
+        shape = (s.members, s.n_units)
+        obs = s.vas.observables(s.y)
+        out = {n: obs[n].reshape(shape) for n in names if n in obs}
+        if isinstance(state, UnitState):
+            out |= self.synapse.observe(state.synapse, [n for n in names if n in syn_mod.VARIABLES])
+        return {n: out[n] for n in names}
+
+    def _hold(self, s: VascularState, inputs) -> None:
+        """New network inputs for the next interval, ``[members, n_units]``."""
+        for k, v in self.check_inputs(inputs, s.members, s.n_units).items():
+            if k not in NETWORK_INPUTS:
+                raise ConfigError(f"inputs: {k!r} is set at the start only; advance takes "
+                                  f"{', '.join(NETWORK_INPUTS)}")
+            s.net_inputs[k] = v.to(dtype=s.y.dtype, device=s.y.device).reshape(-1)
+
+
+@dataclass
+class UnitState:
+    synapse: syn_mod.SynapseState
+    vascular: VascularState
+
+    @property
+    def time_s(self) -> float:
+        return self.vascular.time_s
+
+
+class UnitModel(_CellDriver):
+    """The full unit (model name ``unit``): inputs ``radius_um`` (initial / segment radius, default
+    4.5 um), ``p_transmural`` and ``wss`` (Pa); options: the synapse options (:class:`SynapseOptions`)
+    and ``compile_vascular`` (bool, default: as ``compile``)."""
 
     name = "unit"
     submodels = SUBMODELS
-    presets = vas_mod.PRESETS
+    presets = ("paper", "seed")
     variables = VARIABLES
 
-    def run(self, params, request, compile: bool = False, slow_dt_ms: float = SLOW_DT_MS,
-            compile_vascular: bool | None = None, **option_changes):
-        """Run the request. ``compile``: compile the synapse interval and (unless ``compile_vascular`` is
-        False) the vascular right-hand side; ``option_changes`` override the synapse options of the
-        preset (e.g. ``events=False, noise=False`` for the deterministic unit)."""
-        from ..models import RunResult
+    def __init__(self):
+        self.synapse = syn_mod.SynapseModel()
 
-        preset = params.preset
-        vas = vas_mod.Vascular(params, preset)
-        vascular_only = preset.startswith("dormanns")
-        allowed = vas_mod.OBSERVABLES if vascular_only else VARIABLES
-        unknown = [n for n in request.record if n not in allowed]
-        if unknown:
-            raise ConfigError(f"unknown recorded variable(s) {unknown} for preset {preset}; allowed: "
-                              f"{', '.join(allowed)}")
-        members, n_units = request.member_ids.numel(), request.n_units
-        batch = members * n_units
-        dev, dtype = request.device, request.dtype
-        ratio = request.record_dt_ms / slow_dt_ms
-        if request.record_dt_ms <= 0 or abs(ratio - round(ratio)) > 1e-9:
-            raise ConfigError(f"--record-dt {request.record_dt_ms} ms must be a positive multiple of the "
-                              f"vascular exchange step {slow_dt_ms} ms")
-        n_windows, every = syn_mod.steps_for(request.duration_s, slow_dt_ms, request.record_dt_ms)
-        inputs = dict(request.inputs)
-        radius = _per_unit(inputs.pop("radius_um", 4.5), members, n_units, dtype, dev, "radius_um")
-        cols = syn_mod.batch_columns(request, batch)
-        pv = vas.param_table(batch, {k: v for k, v in cols.items() if k in vas.param_names} or None,
-                             dtype=dtype, device=dev)
-        net_inputs = {k: _per_unit(v, members, n_units, dtype, dev, k) for k, v in inputs.items()}
-        unknown_in = set(net_inputs) - {"p_transmural", "wss"}
-        if unknown_in:
-            raise ConfigError(f"unknown unit input(s) {sorted(unknown_in)}; allowed: radius_um, p_transmural, wss")
-        yv = vas.init_state(pv, radius, net_inputs or None)
-        if compile if compile_vascular is None else compile_vascular:
-            vas.compile()
-        code = torch.zeros(batch, dtype=torch.int8, device=dev)
-        dt_s = slow_dt_ms * 1e-3
-        n_rec = n_windows // every
-        rec = {n: torch.empty(batch, n_rec, dtype=dtype, device=dev) for n in request.record}
-        protocol = vas_mod.DormannsProtocol(int(preset[-4:])) if vascular_only else None
-        if not vascular_only:
-            syn = syn_mod.Synapse(params, syn_mod.options_for(preset, **option_changes))
-            dt = request.dt_ms or syn.options.default_dt_ms
-            syn.check_dt(dt)
-            n_fast = int(round(slow_dt_ms / dt))
-            if abs(n_fast * dt - slow_dt_ms) > 1e-9 * slow_dt_ms:
-                raise ConfigError(f"--dt {dt} ms must divide the exchange step {slow_dt_ms} ms")
-            ps = splitting.pad_columns(syn.param_table(
-                batch, {k: v for k, v in cols.items() if k in syn.param_names} or None, dtype=dtype, device=dev),
-                batch)
-            ys = splitting.pad_columns(syn.init_state(batch, dtype=dtype, device=dev), batch)
-            keys = splitting.pad_columns(
-                rng.stream_keys(request.seed, request.member_ids.to(dev), n_units, syn_mod.N_STREAMS), batch)
-            lo, hi = syn_mod.SCHEMA.bounds(dtype, dev)
-            stepper = syn.stepper(dt, compile)
-            names = [n for n in request.record if n in syn_mod.VARIABLES and n not in syn_mod.EVENT_VARIABLES]
-            events = torch.zeros(2, batch, dtype=dtype, device=dev)
-            syn_code = torch.zeros(ys.shape[1], dtype=torch.int8, device=dev)
-        bar = tqdm(total=n_windows, desc=f"unit ({preset})", unit="window", disable=not request.progress,
-                   mininterval=0.5, leave=False)
-        for w in range(n_windows):
-            if vascular_only:
-                u = protocol.window(w * dt_s, dt_s, yv[0])
-            else:
-                ys, syn_code, _, sums = splitting.run(
-                    stepper, ys, ps, keys, n_steps=n_fast, record_every=n_fast, observe=lambda y, p: {},
-                    lo=lo, hi=hi, n_counts=4, k0=w * n_fast, code=syn_code)
-                sums = sums[:, :batch, 0]
-                events += sums[:2]
-                code = st.merge(code, syn_code[:batch])
-                if syn.options.seed:  # authors: values at the window end
-                    ca, glu = ys[syn_mod.SCHEMA.idx["astro_ca"], :batch], ys[syn_mod.SCHEMA.idx["glu_cleft"], :batch]
-                else:  # paper: means over the window
-                    ca, glu = sums[2] / n_fast, sums[3] / n_fast
-                u = {"ca_astro": ca * 1e-3, "glu_cleft": glu}
-            yv, code = vas.advance(yv, pv, u | net_inputs, dt_s, code)
-            if (w + 1) % every == 0:
-                r = (w + 1) // every - 1
-                obs = vas.observables(yv)
-                if not vascular_only:
-                    obs |= syn_mod.observe(syn, ys, ps, names)
-                    for j, n in enumerate(syn_mod.EVENT_VARIABLES):
-                        obs[n] = events[j].clone()
-                    events.zero_()
-                for n in request.record:
-                    rec[n][:, r] = obs[n][:batch]
-            bar.update(1)
-        bar.close()
-        shape = (members, n_units, -1)
-        t = torch.arange(1, n_rec + 1, dtype=torch.float64) * (every * dt_s)
-        return RunResult(time_s=t, variables={n: v.reshape(shape) for n, v in rec.items()},
-                         status=st.per_member(code, n_units))
+    def parse_options(self, options: dict) -> dict:
+        cv = options.get("compile_vascular")
+        if cv is not None and not isinstance(cv, bool):
+            raise ConfigError(f"options: compile_vascular = {cv!r}; allowed: true, false")
+        rest = {k: v for k, v in options.items() if k != "compile_vascular"}
+        return self.synapse.parse_options(rest) | ({"compile_vascular": cv} if cv is not None else {})
+
+    @staticmethod
+    def _synapse_request(request):
+        """The request of the synapse inside: the options without ``compile_vascular``."""
+        return replace(request, options={k: v for k, v in request.options.items() if k != "compile_vascular"})
+
+    def dt_ms(self, params, request) -> float:
+        return self.synapse.dt_ms(params, self._synapse_request(request))
+
+    def auto_compile(self, params, request) -> bool:
+        return self.synapse.auto_compile(params, self._synapse_request(request))
+
+    def resolved_options(self, params, request) -> dict:
+        cv = request.options.get("compile_vascular")
+        return self.synapse.resolved_options(params, self._synapse_request(request)) | {
+            "compile_vascular": request.compile if cv is None else cv}
+
+    def init(self, params, request) -> UnitState:
+        dt = self.dt_ms(params, request)
+        n_fast = round(SLOW_DT_MS / dt)
+        if abs(n_fast * dt - SLOW_DT_MS) > 1e-9 * SLOW_DT_MS:
+            raise ConfigError(f"--dt {dt} ms must divide the exchange step {SLOW_DT_MS} ms")
+        compile_vascular = self.resolved_options(params, request)["compile_vascular"]
+        vascular = _vascular_state(params, request, params.preset, compile_vascular)
+        return UnitState(self.synapse.init(params, self._synapse_request(request)), vascular)
+
+    def advance(self, state: UnitState, duration_s: float, inputs=None) -> UnitState:
+        """``duration_s`` (whole exchange windows) with the network ``inputs`` held; release events of the
+        interval in ``state.synapse.sums``."""
+        s, v = state.synapse, state.vascular
+        self._hold(v, inputs)
+        batch, n_fast = s.batch, syn_mod.steps_in(SLOW_DT_S, s.stepper.dt)
+        events = {n: torch.zeros(batch, dtype=s.y.dtype, device=s.y.device) for n in syn_mod.EVENT_VARIABLES}
+        for _ in range(_windows(duration_s)):
+            s = self.synapse.advance(s, SLOW_DT_S)
+            for n in events:
+                events[n] += s.sums[n][:batch]
+            v.code = st.merge(v.code, s.code[:batch])
+            if s.syn.options.authors_code:  # authors: values at the window end
+                idx = syn_mod.SCHEMA.idx
+                ca, glu = s.y[idx["astro_ca"], :batch], s.y[idx["glu_cleft"], :batch]
+            else:  # paper: means over the window
+                ca, glu = s.sums["ca_astro_sum"][:batch] / n_fast, s.sums["glu_cleft_sum"][:batch] / n_fast
+            u = {"ca_astro": ca * 1e-3, "glu_cleft": glu}
+            v.y, v.code = v.vas.advance(v.y, v.p, u | v.net_inputs, SLOW_DT_S, v.code)
+            v.windows += 1
+        s.sums = events
+        state.synapse = s
+        return state
+
+    def status(self, state: UnitState) -> torch.Tensor:
+        return st.per_member(state.vascular.code, state.vascular.n_units)
+
+
+class VascularModel(_CellDriver):
+    """The vascular block alone (model name ``vascular``) under the K+ (and, 2016, glutamate) protocol
+    of Dormanns et al. 2015/2016 (:class:`~ngvu_torch.cell.vascular.DormannsProtocol`); the preset
+    names the protocol (:data:`PROTOCOLS`). Option ``compile`` compiles the right-hand side."""
+
+    name = "vascular"
+    submodels = vas_mod.SUBMODELS
+    presets = tuple(PROTOCOLS)
+    variables = vas_mod.OBSERVABLES
+
+    def init(self, params, request) -> VascularState:
+        state = _vascular_state(params, request, params.preset, request.compile)
+        state.protocol = vas_mod.DormannsProtocol(PROTOCOLS[params.preset])
+        return state
+
+    def advance(self, state: VascularState, duration_s: float, inputs=None) -> VascularState:
+        self._hold(state, inputs)
+        for _ in range(_windows(duration_s)):
+            u = state.protocol.window(state.time_s, SLOW_DT_S, state.y[0])
+            state.y, state.code = state.vas.advance(state.y, state.p, u | state.net_inputs, SLOW_DT_S, state.code)
+            state.windows += 1
+        return state
+
+    def status(self, state: VascularState) -> torch.Tensor:
+        return st.per_member(state.code, state.n_units)
+
+
+__all__ = ["UnitModel", "VascularModel", "SUBMODELS", "VARIABLES", "SLOW_DT_MS"]

@@ -11,19 +11,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 import xarray as xr
 
 from ..arterial.inflow import TabulatedInflow
 from ..arterial.network import load_network, path_to
 from ..arterial.solver import SITES, simulate
+from ..backend import DTYPES, parse_dtype
 from ..errors import ConfigError
-from ..integrate import status as st
-from ..outputs import check_out_path, write_dataset
+from ..outputs import check_out_path, dataset, write_dataset
 from ..params import load_params, parse_overrides
 
 HELP = "1D-0D arterial network (37 vessels, RCR outlets) run to a periodic beat; Q0 at vessel 37"
-DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
 
 def add_arguments(p) -> None:
@@ -52,6 +50,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     out = check_out_path(args.out)
+    dtype = parse_dtype(args.dtype, "--dtype")
     if args.members < 1:
         raise ConfigError(f"--members {args.members!r}: must be >= 1")
     overrides = parse_overrides(args.set)
@@ -60,7 +59,7 @@ def run(args) -> int:
     inflow = TabulatedInflow.from_csv(args.inflow) if args.inflow else None
     r = simulate(net, members=args.members, overrides=overrides, beats=args.beats, tol=args.tol,
                  cells_per_cm=args.cells_per_cm, init=args.init, inflow=inflow, samples_per_beat=args.samples,
-                 compile=args.compile, dtype=DTYPES[args.dtype], progress=not args.no_progress)
+                 compile=args.compile, dtype=dtype, progress=not args.no_progress)
     ds = to_dataset(r, net)
     config = {"command": "arterial", "beats": args.beats, "tol": args.tol, "cells_per_cm": args.cells_per_cm,
               "members": args.members, "network": net.source, "windkessel": args.windkessel,
@@ -80,33 +79,27 @@ def run(args) -> int:
 
 
 def to_dataset(r, net) -> xr.Dataset:
-    """The result as an xarray Dataset with units on every variable."""
+    """The result as an xarray Dataset with units on every variable (:func:`ngvu_torch.outputs.dataset`)."""
     m = r.flow.shape[0]
     dims4 = ("member", "vessel", "site", "time")
     coords = {"member": np.arange(m), "vessel": np.arange(1, net.n_vessels + 1), "site": list(SITES),
               "time": ("time", r.time, {"units": "s", "long_name": "time from the start of the last beat"}),
               "outlet": ("outlet", r.outlet_vessels, {"long_name": "terminal vessel number"}),
               "vessel_name": ("vessel", list(net.names))}
-
-    def var(x, dims, units, long):
-        x = x.detach().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
-        return (dims, x, {"units": units, "long_name": long})
-
-    codes = ", ".join(f"{k}={v}" for k, v in st.NAMES.items())
-    return xr.Dataset({
-        "flow": var(r.flow, dims4, "cm^3/s", "volume flow over the last beat"),
-        "pressure": var(r.pressure, dims4, "mmHg", "transmural pressure over the last beat"),
-        "mean_outlet_flow": var(r.mean_outlet_flow, ("member", "outlet"), "cm^3/s", "beat-mean outlet flow"),
-        "q0_vessel37": var(r.q0_vessel37, ("member",), "cm^3/s", "periodic beat mean of Q at the outlet of vessel 37"),
-        "q0_vessel37_from_start": var(r.q0_vessel37_from_start, ("member",), "cm^3/s",
-                                      "mean of Q at the outlet of vessel 37 from t = 0"),
-        "beats": var(r.beats, ("member",), "1", "beats simulated"),
-        "converged": var(r.converged, ("member",), "1", "beat-to-beat change below tol"),
-        "rel_change": var(r.rel_change, ("member",), "1", "last beat-to-beat relative change at the outlets"),
-        "steps_per_beat": var(r.steps_per_beat, ("member",), "1", "time steps of the last beat"),
-        "cfl_max": var(r.cfl_max, ("member",), "1", "largest sampled Courant number"),
-        "status": var(r.status, ("member",), "1", f"status code ({codes})"),
-    }, coords=coords)
+    one = ("member",)
+    return dataset({
+        "flow": (dims4, r.flow, "cm^3/s", "volume flow over the last beat"),
+        "pressure": (dims4, r.pressure, "mmHg", "transmural pressure over the last beat"),
+        "mean_outlet_flow": (("member", "outlet"), r.mean_outlet_flow, "cm^3/s", "beat-mean outlet flow"),
+        "q0_vessel37": (one, r.q0_vessel37, "cm^3/s", "periodic beat mean of Q at the outlet of vessel 37"),
+        "q0_vessel37_from_start": (one, r.q0_vessel37_from_start, "cm^3/s",
+                                   "mean of Q at the outlet of vessel 37 from t = 0"),
+        "beats": (one, r.beats, "1", "beats simulated"),
+        "converged": (one, r.converged, "1", "beat-to-beat change below tol"),
+        "rel_change": (one, r.rel_change, "1", "last beat-to-beat relative change at the outlets"),
+        "steps_per_beat": (one, r.steps_per_beat, "1", "time steps of the last beat"),
+        "cfl_max": (one, r.cfl_max, "1", "largest sampled Courant number"),
+    }, status=r.status, coords=coords)
 
 
 def plot_path(ds: xr.Dataset, net, out: Path) -> list[Path]:

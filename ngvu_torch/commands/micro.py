@@ -10,6 +10,7 @@ import numpy as np
 import torch
 import xarray as xr
 
+from ..backend import parse_device
 from ..errors import ConfigError
 from ..integrate import status
 from ..micro.flow import CoupledFlow, FlowParams
@@ -17,7 +18,7 @@ from ..micro.grid import Grid3D
 from ..micro.network import read_network
 from ..micro.synthetic import synthetic_network
 from ..micro.transport import OxygenParams, OxygenTransport
-from ..outputs import check_out_path, write_dataset
+from ..outputs import check_out_path, dataset, write_dataset
 from ..params.loader import load_params, parse_overrides
 from ..units import M_TO_UM, PA_TO_MMHG, m3s_to_cm3s
 
@@ -59,8 +60,7 @@ def _validate(args) -> None:
         raise ConfigError(f"--members {args.members}: need at least 1")
     if not (np.isfinite(args.radii_scale) and args.radii_scale > 0):
         raise ConfigError(f"--radii-scale {args.radii_scale}: must be a positive number")
-    if args.device != "cpu" and not (args.device.startswith("cuda") and torch.cuda.is_available()):
-        raise ConfigError(f"--device {args.device!r}: allowed cpu, or cuda[:N] when a CUDA device is present")
+    parse_device(args.device, "--device")
     if args.oxygen == "transient" and not (args.dt > 0 and args.duration >= args.dt and args.record_dt >= args.dt):
         raise ConfigError(f"--duration {args.duration} / --dt {args.dt} / --record-dt {args.record_dt}: "
                           f"need 0 < dt <= record-dt and dt <= duration")
@@ -98,6 +98,7 @@ def run(args) -> int:
 
 
 def _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times) -> xr.Dataset:
+    """The run as an xarray Dataset with units on every variable (:func:`ngvu_torch.outputs.dataset`)."""
     zyx = ("z", "y", "x")
     b = radii.shape[0]
     tdims, tshape = ((), ()) if times is None else (("time",), (len(times),))
@@ -120,11 +121,7 @@ def _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times) -> xr.Dataset:
         "po2_vessel": (("member",) + tdims + ("node",), po2_v * PA_TO_MMHG, "mmHg", "vessel pO2"),
         "po2_tissue": (("member",) + tdims + zyx, po2_t.reshape(b, *tshape, *grid.zyx) * PA_TO_MMHG, "mmHg",
                        "tissue pO2"),
-        "status": (("member",), torch.where(finite, status.OK, status.NONFINITE).to(torch.int8), "1",
-                   "member status (0 ok)"),
     }
-    data = {k: xr.DataArray(np.asarray(a.cpu().numpy() if torch.is_tensor(a) else a), dims=d,
-                            attrs={"units": u, "long_name": n}) for k, (d, a, u, n) in v.items()}
     coords = {
         "x": ("x", grid.axis_centres(0) * M_TO_UM, {"units": "um"}),
         "y": ("y", grid.axis_centres(1) * M_TO_UM, {"units": "um"}),
@@ -136,7 +133,7 @@ def _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times) -> xr.Dataset:
     }
     if times is not None:
         coords["time"] = ("time", times, {"units": "s"})
-    return xr.Dataset(data, coords=coords)
+    return dataset(v, status=torch.where(finite, status.OK, status.NONFINITE), coords=coords)
 
 
 def _roles(net, bc) -> np.ndarray:

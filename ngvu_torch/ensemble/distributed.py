@@ -1,7 +1,7 @@
 """Chunks as dask.distributed tasks, on a running cluster (``--scheduler ADDRESS``) or a local one
 (``--workers N``: N single-threaded worker processes).
 
-Each task runs :func:`.runner.run_chunk` on its worker: it reads its rows of the sampled design from
+Each task runs the runner's chunk function (:func:`.runner.run_chunk`) on its worker: it reads its rows of the sampled design from
 the shared store, runs the model, and writes its own chunk-aligned region directly to the store
 (marked complete last), so nothing but the statuses and timings travels back. The model object and
 the parameter set are shipped once per task (small, picklable); a member's random numbers depend only
@@ -15,7 +15,6 @@ import contextlib
 import logging
 
 from ..errors import ConfigError
-from .runner import run_chunk
 
 
 @contextlib.contextmanager
@@ -40,7 +39,7 @@ def dask_client(workers: int | None = None, scheduler: str | None = None):
         yield client
 
 
-def _task(spec, model, params, index: int):
+def _task(run_chunk, spec, model, params, index: int):
     import torch
     from distributed import get_worker
 
@@ -48,11 +47,12 @@ def _task(spec, model, params, index: int):
     return run_chunk(spec, model, params, index)
 
 
-def run_chunks_dask(client, spec, model, params, chunks):
-    """Run ``chunks`` as tasks; yields (statuses, phase times) as they finish."""
+def run_chunks_dask(client, run_chunk, spec, model, params, chunks):
+    """Run ``run_chunk(spec, model, params, i)`` for ``chunks`` as tasks; yields (statuses, phase times)
+    as they finish."""
     from distributed import as_completed
 
-    futures = [client.submit(_task, spec, model, params, i, key=f"ngvu-{spec.hash()[:12]}-chunk-{i}", pure=False)
-               for i in chunks]
+    futures = [client.submit(_task, run_chunk, spec, model, params, i, key=f"ngvu-{spec.hash()[:12]}-chunk-{i}",
+                             pure=False) for i in chunks]
     for fut in as_completed(futures):
         yield fut.result()

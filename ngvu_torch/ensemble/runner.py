@@ -2,9 +2,11 @@
 
 ``run_ensemble`` prepares (or resumes) the store, then runs every incomplete chunk, locally in turn
 or as dask tasks (:mod:`.distributed`). A chunk (``run_chunk``) reads its rows of the sampled design
-from the store, runs the model on the spec's device with the GLOBAL member ids (so its random
-numbers do not depend on the chunking), computes the QoIs on the device, masks the outputs of
-failed members (status != OK -> NaN), and writes its region, marked complete last.
+from the store, runs the model through the shared time loop (:func:`ngvu_torch.simulation.run`, via
+``model.run``) on the spec's device, compiled as the spec says, with the GLOBAL member ids (so its
+random numbers do not depend on the chunking), computes the QoIs on the device, masks the outputs of
+failed members (status != OK -> NaN), and writes its region, marked complete last. Compiled steps
+are cached per process, so a process (or dask worker) compiles once per model configuration.
 """
 
 from __future__ import annotations
@@ -52,7 +54,7 @@ def run_chunk(spec, model, params, index: int) -> tuple[np.ndarray, dict[str, fl
         per_member={p.name: torch.as_tensor(member_sample[:, j], **kw) for j, p in enumerate(spec.member_params())},
         per_unit={p.name: torch.as_tensor(unit_sample[..., j], **kw) for j, p in enumerate(spec.unit_params())},
         inputs={k: torch.tensor(v, **kw).expand(_size(sl), -1) for k, v in spec.inputs.items()},
-        device=spec.device, dtype=spec.torch_dtype)
+        device=spec.device, dtype=spec.torch_dtype, options=dict(spec.options), compile=spec.compile)
     lap()
     result = model.run(params, request)
     lap()
@@ -117,7 +119,7 @@ def run_ensemble(spec, *, overwrite: bool = False, progress: bool = True, worker
         if client is not None:
             from .distributed import run_chunks_dask
 
-            results = run_chunks_dask(client, spec, model, params, todo)
+            results = run_chunks_dask(client, run_chunk, spec, model, params, todo)
         else:
             results = (run_chunk(spec, model, params, i) for i in todo)
         try:

@@ -13,6 +13,9 @@ A spec file (``ensembles/*.toml``) has top-level keys and five optional tables::
     device = "cpu"               # cpu, cuda, cuda:N
     dtype = "float64"            # float64 (reference) or float32
     out = "smoke.zarr"           # output store (relative to the working directory; stored absolute)
+    compile = "auto"             # torch.compile the model: "auto" (the CLI's rule), true or false
+
+    [options]                    # model options, e.g. noise = false (checked by the model)
 
     [set]                        # fixed overrides, dotted name = value
     "astrocyte.v_beta" = 0.3
@@ -48,20 +51,20 @@ from pathlib import Path
 
 import torch
 
+from ..backend import DTYPES, parse_device, parse_dtype
 from ..errors import ConfigError
-from ..models import get_model
+from ..models import RunRequest, get_model
 from ..outputs import check_out_path
 from ..params import load_params
 from ..params.loader import ParamSet
 from .qoi import QoI, parse_qoi
-from .store import record_times
+from ..simulation import record_times, resolve_compile
 from .sampling import SAMPLERS, Distribution, parse_distribution
 
 _TOP = {"model", "preset", "duration_s", "dt_ms", "n_units", "members", "seed", "chunk_size", "device",
-        "dtype", "out", "set", "inputs", "record", "sampler", "params", "qoi"}
+        "dtype", "out", "compile", "options", "set", "inputs", "record", "sampler", "params", "qoi"}
 _RECORD = {"variables", "dt_ms"}
 _SAMPLER = {"method", "scramble", "second_order", "base_samples"}
-DTYPES = {"float64": torch.float64, "float32": torch.float32}
 LAYOUT_KEYS = ("chunk_size", "out")  # how a run is laid out, not what it computes (not hashed)
 
 
@@ -100,6 +103,8 @@ class EnsembleSpec:
     second_order: bool
     params: tuple[ParamSpec, ...]
     qois: tuple[QoI, ...]
+    compile: bool = False  # resolved from "auto" | true | false
+    options: dict = field(default_factory=dict)  # model options, validated by the model
     resolved_params: dict = field(repr=False, default_factory=dict)
 
     @property
@@ -131,7 +136,8 @@ class EnsembleSpec:
         return {
             "model": self.model, "preset": self.preset, "duration_s": self.duration_s, "dt_ms": self.dt_ms,
             "n_units": self.n_units, "members": self.members, "seed": self.seed, "device": self.device,
-            "dtype": self.dtype, "chunk_size": self.chunk_size, "out": self.out, "set": dict(self.fixed),
+            "dtype": self.dtype, "chunk_size": self.chunk_size, "out": self.out, "compile": self.compile,
+            "options": dict(self.options), "set": dict(self.fixed),
             "inputs": {k: list(v) for k, v in self.inputs.items()},
             "record": {"variables": list(self.record), "dt_ms": self.record_dt_ms},
             "sampler": {"method": self.sampler, "scramble": self.scramble, "second_order": self.second_order},
@@ -168,7 +174,8 @@ def _get(table: dict, key: str, kind, where: str, default=None, required: bool =
             raise ConfigError(f"{where}: missing required key {key!r}")
         return default
     v = table[key]
-    ok = isinstance(v, kind) and not (isinstance(v, bool) and kind is not bool)
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    ok = isinstance(v, kinds) and not (isinstance(v, bool) and bool not in kinds)
     if not ok:
         names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
         raise ConfigError(f"{where}: {key} = {v!r} must be {names}")
@@ -183,30 +190,23 @@ def _positive(v, key: str, where: str, integer: bool = False):
     return int(v) if integer else float(v)
 
 
-def _check_device(device: str, where: str) -> str:
-    try:
-        dev = torch.device(device)
-    except RuntimeError:
-        raise ConfigError(f"{where}: device = {device!r} is not a torch device; use cpu or cuda[:N]") from None
-    if dev.type not in ("cpu", "cuda"):
-        raise ConfigError(f"{where}: device = {device!r}; allowed: cpu, cuda[:N]")
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"{where}: device = {device!r} but no CUDA device is available; use cpu")
-    return device
-
-
-def load_spec(path, *, members: int | None = None, chunk_size: int | None = None, out: str | None = None,
-              device: str | None = None, dtype: str | None = None) -> EnsembleSpec:
-    """Read and validate ``path``; keyword arguments are command-line overrides (None: from the file)."""
-    path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: spec file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML ({e})") from None
-    w = str(path)
+def load_spec(source, *, members: int | None = None, chunk_size: int | None = None, out: str | None = None,
+              device: str | None = None, dtype: str | None = None, compile=None) -> EnsembleSpec:
+    """Read and validate a spec: a TOML file path or a dict of the same keys; keyword arguments are
+    command-line overrides (None: from the spec)."""
+    if isinstance(source, dict):
+        doc, path = source, Path(str(source.get("out", "ensemble.zarr"))).with_suffix(".toml")
+        w = "spec"
+    else:
+        path = Path(source)
+        try:
+            with open(path, "rb") as f:
+                doc = tomllib.load(f)
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: spec file not found") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{path}: not valid TOML ({e})") from None
+        w = str(path)
     _check_keys(doc, _TOP, w)
 
     model_name = _get(doc, "model", str, w, required=True)
@@ -230,9 +230,15 @@ def load_spec(path, *, members: int | None = None, chunk_size: int | None = None
     if seed < 0:
         raise ConfigError(f"{w}: seed = {seed!r} must be >= 0")
     dtype = dtype if dtype is not None else _get(doc, "dtype", str, w, "float64")
-    if dtype not in DTYPES:
-        raise ConfigError(f"{w}: dtype = {dtype!r}; allowed: {', '.join(DTYPES)}")
-    device = _check_device(device if device is not None else _get(doc, "device", str, w, "cpu"), w)
+    try:
+        parse_dtype(dtype)
+        device = parse_device(device if device is not None else _get(doc, "device", str, w, "cpu"))
+    except ConfigError as e:
+        raise ConfigError(f"{w}: {e}") from None
+    try:
+        options = model.parse_options(dict(_get(doc, "options", dict, w, {})))
+    except ConfigError as e:
+        raise ConfigError(f"{w}: [options]: {e}") from None
 
     inputs = _inputs(_get(doc, "inputs", dict, w, {}), model, n_units, f"{w}: [inputs]")
 
@@ -318,12 +324,19 @@ def load_spec(path, *, members: int | None = None, chunk_size: int | None = None
                                   f"(every {record_dt:g} ms)")
     out = out if out is not None else _get(doc, "out", str, w, f"{path.stem}.zarr")
     out = str(check_out_path(out).resolve())  # absolute: dask workers may run elsewhere
+    compile = compile if compile is not None else _get(doc, "compile", (str, bool), w, "auto")
+    probe = RunRequest(member_ids=torch.arange(1), n_units=n_units, duration_s=duration, record=(),
+                       record_dt_ms=record_dt, seed=seed, dt_ms=dt_ms, options=options)
+    try:
+        compile = resolve_compile(compile, model, params, probe)
+    except ConfigError as e:
+        raise ConfigError(f"{w}: {e}") from None
     return EnsembleSpec(
         path=w, model=model_name, preset=preset, duration_s=duration, dt_ms=dt_ms, n_units=n_units,
         members=members, seed=seed, chunk_size=chunk_size, device=device, dtype=dtype, out=out,
         fixed={k: float(v) for k, v in fixed.items()}, inputs=inputs, record=tuple(record), record_dt_ms=record_dt,
         sampler=method, scramble=scramble, second_order=second_order, params=tuple(pspecs), qois=tuple(qois),
-        resolved_params={k: v["value"] for k, v in params.resolved().items()},
+        compile=compile, options=options, resolved_params={k: v["value"] for k, v in params.resolved().items()},
     )
 
 
@@ -371,4 +384,4 @@ def _members(method: str, members, base, d: int, second_order: bool, where: str)
     return members
 
 
-__all__ = ["EnsembleSpec", "ParamSpec", "load_spec", "DTYPES"]
+__all__ = ["EnsembleSpec", "ParamSpec", "load_spec"]

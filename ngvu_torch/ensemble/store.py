@@ -33,19 +33,10 @@ import zarr
 from .. import __version__
 from ..errors import ConfigError
 from ..integrate import status as st
+from ..simulation import record_times
 
 _CHUNK_BYTES = 16 * 2**20  # largest zarr chunk of a recorded variable (members divide the compute chunk)
 STATUS_FLAGS = {-1: "not_run", **st.NAMES}
-
-
-def record_times(duration_s: float, record_dt_ms: float) -> np.ndarray:
-    """Record grid (s), the one every model records on: t_k = k dt_rec, k = 1 .. floor(T / dt_rec).
-
-    Record k holds the state at the end of interval k (event counts: the events within it).
-    """
-    dt = record_dt_ms * 1e-3
-    n = int(np.floor(duration_s / dt + 1e-9))
-    return np.arange(1, n + 1) * dt
 
 
 def _zarr_member_chunk(chunk_size: int, bytes_per_member: int) -> int:

@@ -49,16 +49,17 @@ def pad_columns(x: torch.Tensor, batch: int) -> torch.Tensor:
 
 
 class Stepper:
-    """Advances a splitting step ``step(y, p, t, k, keys, code, lo, hi) -> (y, code, *counts)`` over whole
-    intervals of ``n`` steps of ``dt`` (ms), at time ``t = k * dt``.
+    """Advances a splitting step ``step(y, p, t, k, keys, code, lo, hi) -> (y, code, *sums)`` over whole
+    intervals of ``n`` steps of ``dt`` (ms), at time ``t = k * dt``; ``sums`` names the step outputs
+    that :meth:`interval` sums over the interval (release events, window means).
 
     Eager: a Python loop. Compiled: the interval is one ``torch.compile``-d ``while_loop`` with the C++
     wrapper, so a step costs no Python dispatch, guard check or per-step tensor creation (static
     shapes; one compile per batch size, about a minute cold and seconds from the inductor cache).
     """
 
-    def __init__(self, step, dt: float, compile: bool = False):
-        self.step, self.dt = step, dt
+    def __init__(self, step, dt: float, compile: bool = False, sums: tuple[str, ...] = ()):
+        self.step, self.dt, self.sums = step, dt, tuple(sums)
         self.advance = (torch.compile(self._interval, dynamic=False, fullgraph=True,
                                       options={"cpp_wrapper": True}) if compile else self._loop)
 
@@ -77,6 +78,13 @@ class Stepper:
         for _ in range(int(k_end - k)):
             y, code, acc, k = body(y, code, acc, k)
         return y, code, acc, k
+
+    def interval(self, y, code, k, n_steps: int, p, keys, lo, hi):
+        """``n_steps`` steps from step counter ``k`` (int64 0-d): ``(y, code, k, sums)`` with ``sums`` the
+        named step outputs summed over the interval, each ``[batch]``."""
+        acc = torch.zeros(len(self.sums), y.shape[1], dtype=y.dtype, device=y.device)
+        y, code, acc, k = self.advance(y, code, acc, k, k + n_steps, p, keys, lo, hi)
+        return y, code, k, dict(zip(self.sums, acc.unbind(0)))
 
 
 def run(stepper: Stepper, y, p, keys, *, n_steps: int, record_every: int, observe, lo, hi, n_counts: int,

@@ -6,6 +6,8 @@ neuronal Ca and nNOS held (:meth:`ngvu_torch.cell.vascular.Vascular.advance`). C
 the outputs (``status``, dims ``(member,)``).
 """
 
+from enum import IntEnum
+
 import torch
 
 OK = 0
@@ -16,6 +18,7 @@ NO_POLE = 4  # neuronal Ca reached the nNOS activation pole (seed's NMDA sign); 
 
 NAMES = {OK: "ok", NONFINITE: "nonfinite", OUT_OF_RANGE: "out_of_range", SOLVER_FAILURE: "solver_failure",
          NO_POLE: "no_pole"}
+Status = IntEnum("Status", {name.upper(): code for code, name in NAMES.items()})  # the codes by name (root API)
 
 
 def fatal(code: torch.Tensor) -> torch.Tensor:

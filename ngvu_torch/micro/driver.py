@@ -1,0 +1,211 @@
+"""The 3D-1D capillary network as a driver (model ``capillary``, axis ``segment``; :mod:`ngvu_torch.models`).
+
+:meth:`CapillaryDriver.init` assembles the coupled flow (:class:`~.flow.CoupledFlow`) on the
+network and a tissue grid around it, solves it at the initial radii and starts the oxygen from its
+steady state at those radii (:meth:`~.transport.OxygenTransport.steady`).
+:meth:`CapillaryDriver.advance` takes the radii of the interval (input ``radius_um``, held), solves
+the stationary flow again where they changed, and advances the oxygen by implicit-Euler steps of
+``oxygen_dt_s`` (:meth:`~.transport.OxygenTransport.transient`):
+
+    V_i (C(P_i)^(n+1) - C(P_i)^n) / dt + [advection, diffusion, wall exchange]^(n+1) = [inflow]^(n+1)
+    V (P3_c^(n+1) - P3_c^n) / dt + [diffusion, exchange, uptake]^(n+1) = 0
+
+(equations in :mod:`.transport`). Observables per segment e = (i, j) of the current flow and oxygen:
+Q_e (cm^3/s), u_e = Q_e / (pi R_e^2) (mm/s), tau_e = 4 mu |Q_e| / (pi R_e^3) (Pa), the transmural
+pressure (mmHg), R_e (um) and pO2_e = (P_i + P_j) / 2 (mmHg); per member the mean tissue pO2 over the
+grid cells (mmHg). A member whose flow or oxygen turns non-finite gets NONFINITE; a member whose
+``radius_um`` input of an interval is non-finite or outside the Pries law (R <= 0.55 um) gets
+OUT_OF_RANGE and keeps its last valid radii.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..errors import ConfigError
+from ..integrate import status as st
+from ..models import DriverBase, Observable
+from ..units import M_TO_UM, PA_TO_MMHG, UM_TO_M, m3s_to_cm3s
+from .flow import CoupledFlow, FlowParams, FlowSolution
+from .grid import Grid3D
+from .network import Network, read_network
+from .synthetic import synthetic_network
+from .transport import OxygenParams, OxygenState, OxygenTransport
+
+VARIABLES = {
+    "flow": Observable("cm^3/s", "segment flow (from node0 to node1)"),
+    "velocity": Observable("mm/s", "mean blood velocity Q / (pi R^2)"),
+    "wall_shear_stress": Observable("Pa", "wall shear stress 4 mu |Q| / (pi R^3)"),
+    "transmural_pressure": Observable("mmHg", "segment mean p1 minus surface-averaged tissue pressure"),
+    "radius": Observable("um", "segment radius"),
+    "po2_segment": Observable("mmHg", "vessel pO2, mean of the segment's two nodes"),
+    "po2_tissue_mean": Observable("mmHg", "tissue pO2, mean over the grid cells"),
+}
+DIMS = {"po2_tissue_mean": ()}
+INPUTS = {"radius_um": Observable("um", "segment radius (default: the network's)")}
+OPTIONS = {"grid": 32, "oxygen_dt_s": 0.1, "hill": False}
+MIN_RADIUS_UM = 0.55  # Pries law: diameters > 1.1 um
+
+
+@dataclass
+class CapillaryState:
+    """Flow and oxygen of a batch: radii ``[B, n_seg]`` (m), the flow solution at those radii, the
+    oxygen unknowns ``c = [P_vessel (n_nodes) | P_tissue (n_cells)]`` ``[B, n]`` (Pa), status codes."""
+
+    flow: CoupledFlow
+    oxygen: OxygenTransport
+    radii: torch.Tensor
+    sol: FlowSolution
+    c: torch.Tensor
+    code: torch.Tensor  # int8 [B]
+    dt_s: float  # oxygen step
+    steps: int = 0  # oxygen steps taken
+
+
+class CapillaryDriver(DriverBase):
+    """The capillary network and tissue (model name ``capillary``): one entry per segment of ``network``
+    (a Secomb/DGF file or :class:`~ngvu_torch.micro.network.Network`; default ``synthetic_network(0)``).
+
+    Input ``radius_um`` (``[members, n_seg]``, default the network radii). Options: ``grid`` (tissue
+    cells per side, integer >= 2, default 32), ``oxygen_dt_s`` (implicit-Euler oxygen step, s, > 0,
+    default 0.1; the grain of every advance and record interval), ``hill`` (haemoglobin binding,
+    default False). The ``micro`` parameters are shared by the batch (no per-member values)."""
+
+    name = "capillary"
+    axis = "segment"
+    submodels = ("micro",)
+    presets = ("paper",)
+    variables = VARIABLES
+    dims = DIMS
+    inputs = INPUTS
+    record_dt_ms = 1000.0
+    grain_name = "the oxygen step"
+
+    def parse_options(self, options: dict) -> dict:
+        self.check_option_names(options, OPTIONS)
+        o = OPTIONS | dict(options)
+        grid, dt, hill = o["grid"], o["oxygen_dt_s"], o["hill"]
+        if not (isinstance(grid, (int, np.integer)) and not isinstance(grid, bool) and grid >= 2):
+            raise ConfigError(f"options: grid = {grid!r}; allowed: an integer >= 2 (tissue cells per side)")
+        if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and math.isfinite(dt) and dt > 0):
+            raise ConfigError(f"options: oxygen_dt_s = {dt!r}; allowed: a finite number > 0 s")
+        if not isinstance(hill, bool):
+            raise ConfigError(f"options: hill = {hill!r}; allowed: true, false")
+        return {"grid": int(grid), "oxygen_dt_s": float(dt), "hill": hill}
+
+    def layout(self, n_units, network, inputs):
+        """One entry per segment of ``network`` (default ``synthetic_network(0)``)."""
+        if network is None:
+            net = synthetic_network(0)
+        else:
+            net = network if isinstance(network, Network) else read_network(network)
+        if n_units is not None and n_units != net.n_segments:
+            raise ConfigError(f"n_units = {n_units!r} but the network {net.source} has {net.n_segments} segments; "
+                              "allowed: None or that number")
+        return net.n_segments, inputs, net
+
+    def grain_ms(self, params, request) -> float:
+        return self.parse_options(request.options)["oxygen_dt_s"] * 1e3
+
+    def init(self, params, request) -> CapillaryState:
+        o = self.parse_options(request.options)
+        for what in ("per_member", "per_unit"):
+            if getattr(request, what):
+                raise ConfigError(f"{what}: model capillary shares its micro parameters over the batch (got "
+                                  f"{', '.join(getattr(request, what))}); allowed: none (vary inputs['radius_um'])")
+        if request.dt_ms is not None:
+            raise ConfigError(f"dt_ms = {request.dt_ms!r}: model capillary steps its oxygen by option oxygen_dt_s; "
+                              "allowed: None")
+        net = request.network if request.network is not None else synthetic_network(0)
+        if request.n_units != net.n_segments:
+            raise ConfigError(f"n_units = {request.n_units!r} but the network {net.source} has {net.n_segments} "
+                              "segments")
+        if "radius_um" in request.inputs:
+            r_um = request.inputs["radius_um"]
+            bad = ~(r_um > MIN_RADIUS_UM)
+            if bool(bad.any()):
+                m, e = (int(k) for k in torch.nonzero(bad)[0])
+                raise ConfigError(f"inputs['radius_um']: member {m} segment {e} = {float(r_um[m, e])!r} um; allowed: "
+                                  f"> {MIN_RADIUS_UM} um (Pries viscosity law: diameters > 1.1 um)")
+            radii = r_um * UM_TO_M
+        else:
+            radii = torch.as_tensor(net.radii)[None].repeat(request.members, 1)
+        flow = CoupledFlow(net, Grid3D.around(net.nodes, o["grid"]), FlowParams.from_params(params),
+                           dtype=request.dtype, device=request.device)
+        radii = flow.check_radii(radii)
+        sol = flow.solve(radii)
+        oxygen = OxygenTransport(flow, OxygenParams.from_params(params, hill=o["hill"]))
+        start = oxygen.steady(sol, radii)
+        c = torch.cat([start.po2_vessel, start.po2_tissue], dim=1)
+        code = torch.zeros(request.members, dtype=torch.int8, device=radii.device)
+        state = CapillaryState(flow, oxygen, radii, sol, c, code, o["oxygen_dt_s"])
+        self._flag_nonfinite(state)
+        return state
+
+    def advance(self, state: CapillaryState, duration_s: float, inputs=None) -> CapillaryState:
+        """``duration_s`` (whole oxygen steps) with ``inputs['radius_um']`` held: flow at those radii,
+        then implicit-Euler oxygen steps from the current pO2."""
+        k = round(duration_s / state.dt_s)
+        if k < 1 or abs(k * state.dt_s - duration_s) > 1e-9 * max(1.0, duration_s):
+            raise ConfigError(f"duration_s = {duration_s!r}: allowed: a positive multiple of the oxygen step "
+                              f"{state.dt_s:g} s")
+        if inputs:
+            radii = self._radii(state, inputs)
+            if not torch.equal(radii, state.radii):
+                state.radii, state.sol = radii, state.flow.solve(radii)
+        n1 = state.flow.n1
+        start = OxygenState(state.c[:, :n1], state.c[:, n1:], 0, 0)
+        _, c = state.oxygen.transient(state.sol, state.radii, duration_s, state.dt_s, record_every=k, start=start)
+        state.c, state.steps = c[-1], state.steps + k
+        self._flag_nonfinite(state)
+        return state
+
+    def _radii(self, state: CapillaryState, inputs) -> torch.Tensor:
+        """Radii (m) of the next interval from ``inputs['radius_um']`` (a scalar, ``[n_seg]`` or
+        ``[members, n_seg]``); invalid members keep theirs and get OUT_OF_RANGE."""
+        unknown = sorted(set(inputs) - set(INPUTS))
+        if unknown:
+            raise ConfigError(f"inputs: unknown input(s) {', '.join(unknown)} of model capillary; allowed: radius_um")
+        b, n = state.radii.shape
+        r_um = torch.as_tensor(inputs["radius_um"]).to(dtype=state.radii.dtype, device=state.radii.device)
+        if r_um.dim() == 0 or tuple(r_um.shape) == (n,):
+            r_um = r_um.expand(b, n)
+        if tuple(r_um.shape) != (b, n):
+            raise ConfigError(f"inputs['radius_um']: shape {tuple(r_um.shape)}; allowed: a scalar, ({n},) or "
+                              f"({b}, {n}) for {b} members x {n} segments")
+        ok = (torch.isfinite(r_um) & (r_um > MIN_RADIUS_UM)).all(dim=1)
+        state.code = st.merge(state.code, torch.where(ok, st.OK, st.OUT_OF_RANGE).to(torch.int8))
+        return torch.where((ok & (state.code == st.OK))[:, None], r_um * UM_TO_M, state.radii)
+
+    @staticmethod
+    def _flag_nonfinite(state: CapillaryState) -> None:
+        sol = state.sol
+        finite = (torch.isfinite(sol.p_vessel).all(1) & torch.isfinite(sol.p_tissue).all(1)
+                  & torch.isfinite(state.c).all(1))
+        state.code = st.merge(state.code, torch.where(finite, st.OK, st.NONFINITE).to(torch.int8))
+
+    def observe(self, state: CapillaryState, names) -> dict[str, torch.Tensor]:
+        sol, n1, edges = state.sol, state.flow.n1, state.flow.net.edges
+        get = {
+            "flow": lambda: m3s_to_cm3s(sol.flow),
+            "velocity": lambda: sol.velocity * 1e3,
+            "wall_shear_stress": lambda: sol.wall_shear_stress,
+            "transmural_pressure": lambda: sol.transmural * PA_TO_MMHG,
+            "radius": lambda: state.radii * M_TO_UM,
+            "po2_segment": lambda: 0.5 * (state.c[:, edges[:, 0]] + state.c[:, edges[:, 1]]) * PA_TO_MMHG,
+            "po2_tissue_mean": lambda: state.c[:, n1:].mean(dim=1) * PA_TO_MMHG,
+        }
+        return {n: get[n]() for n in names}
+
+    def status(self, state: CapillaryState) -> torch.Tensor:
+        return state.code
+
+    def coords(self, request) -> dict:
+        """``segment`` (index) and ``segment_nodes`` (its two node indices, flow positive from the first)."""
+        net = request.network if request.network is not None else synthetic_network(0)
+        return {"segment": ("segment", np.arange(net.n_segments), {"long_name": "segment index"}),
+                "segment_nodes": (("segment", "end"), net.edges, {"long_name": "node indices (node0, node1)"})}
