@@ -13,12 +13,13 @@ import sys
 
 from .errors import ConfigError
 
-COMMANDS = ("synapse", "cell", "arterial", "micro", "ensemble", "summarize")
+COMMANDS = ("synapse", "cell", "arterial", "micro", "ensemble", "summarize", "surrogate", "sobol", "check")
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2
-        sys.stderr.write(f"ngvu: error: {message}\n")
+        one_line = " ".join(message.splitlines())
+        sys.stderr.write(f"ngvu: error: {one_line}\n")
         raise SystemExit(2)
 
 
@@ -43,7 +44,8 @@ def main(argv=None) -> int:
     try:
         return int(args._run(args) or 0)
     except ConfigError as e:
-        sys.stderr.write(f"ngvu {args.command}: error: {e}\n")
+        one_line = " ".join(str(e).splitlines())  # a value given on the command line may hold a newline
+        sys.stderr.write(f"ngvu {args.command}: error: {one_line}\n")
         return 2
 
 

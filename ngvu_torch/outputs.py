@@ -4,12 +4,20 @@
 :class:`xarray.Dataset` with ``units``/``long_name`` on every variable and the CF status flags;
 :func:`run_dataset` is the Dataset of a recorded run (coords ``member`` = global ids, the model's
 axis, ``time`` in s; the resolved parameters and configuration as attributes).
+
+Output safety, shared by every command: :func:`prepare_output` checks before any work that the
+parent of ``--out`` is writable (a probe directory) and refuses an existing path unless
+``--overwrite``, and even then removes only a store that carries the root attribute
+:data:`MARKER` (written by :func:`write_dataset` and by the ensemble store), never anything else.
+:func:`write_dataset` writes to the sibling ``PATH.tmp-<pid>`` and renames it when complete.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -69,36 +77,89 @@ def run_dataset(driver, params, request, result, extra_attrs: dict | None = None
     return dataset(variables, status=result.status, coords=coords, attrs=attrs)
 
 
-def check_out_path(path, overwrite: bool = True) -> Path:
-    """Validate an output store path before any work (``.zarr`` suffix, writable parent)."""
+MARKER = "ngvu_torch_store"  # root attribute of every store this project writes: "run" or "ensemble"
+
+
+def is_own_store(path) -> bool:
+    """Whether ``path`` is a zarr directory whose root carries :data:`MARKER` (read as JSON, no code run)."""
+    meta = Path(path) / "zarr.json"
+    try:
+        attrs = json.loads(meta.read_text()).get("attributes", {})
+    except (OSError, ValueError, AttributeError):
+        return False
+    return isinstance(attrs, dict) and attrs.get(MARKER) in ("run", "ensemble")
+
+
+def check_out_path(path) -> Path:
+    """Validate an output path before any work: a ``.zarr`` name whose parent is a writable directory.
+
+    Writability is proven by creating and removing a probe directory in the parent, so a path under
+    a regular file, in a missing or read-only directory, is refused here and not after the run.
+    """
     p = Path(path)
     if p.suffix != ".zarr":
         raise ConfigError(f"--out {path!s}: the output must be a directory ending in .zarr")
-    if p.exists() and not overwrite:
-        raise ConfigError(f"--out {path!s} exists; use --overwrite")
-    if p.exists() and not p.is_dir():
-        raise ConfigError(f"--out {path!s} exists and is not a zarr directory")
-    parent = p.resolve().parent
-    if not parent.exists():
-        raise ConfigError(f"--out {path!s}: directory {parent} does not exist")
+    parent = p.absolute().parent
+    if not parent.is_dir():
+        raise ConfigError(f"--out {path!s}: {parent} is not an existing directory")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=f".{p.name}.probe-", dir=parent))
+    except OSError as e:
+        raise ConfigError(f"--out {path!s}: cannot write in {parent} ({e.strerror})") from None
     return p
 
 
-def write_dataset(ds: xr.Dataset, path, config: dict | None = None) -> Path:
+def add_out(p, what: str = "output store PATH.zarr") -> None:
+    """The ``--out`` and ``--overwrite`` options of a command that writes one store."""
+    p.add_argument("--out", required=True, help=what)
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing store written by ngvu-torch (nothing else is ever removed)")
+
+
+def prepare_output(path, overwrite: bool = False) -> Path:
+    """:func:`check_out_path`, and an existing ``path`` refused unless ``overwrite``; even then only
+    a store written by this project (root attribute :data:`MARKER`) may be replaced, never anything else."""
+    p = check_out_path(path)
+    if p.exists() or p.is_symlink():
+        if not overwrite:
+            raise ConfigError(f"--out {path!s} exists; use --overwrite to replace a store written by ngvu-torch")
+        if p.is_symlink() or not is_own_store(p):
+            raise ConfigError(f"--out {path!s} exists and is not a store written by ngvu-torch (no {MARKER} "
+                              "attribute); it is never removed, choose another path")
+    return p
+
+
+def write_dataset(ds: xr.Dataset, path, config: dict | None = None, overwrite: bool = False) -> Path:
     """Write ``ds`` (with ``units`` attributes on every variable) to ``path`` as zarr v3.
 
-    ``config`` (e.g. the command line) is merged into the JSON ``config`` attribute of the run.
-    An existing store at ``path`` is replaced.
+    ``config`` (e.g. the command line) is merged into the JSON ``config`` attribute of the run; the
+    root gets ``ngvu_torch_store = "run"`` (:data:`MARKER`). The store is written to the sibling
+    ``PATH.tmp-<pid>`` and renamed to ``path`` when complete, so a killed run leaves no store at
+    ``path``. An existing ``path`` follows :func:`prepare_output` (replaced only with ``overwrite``
+    and only if ngvu-torch wrote it).
     """
-    p = Path(path)
+    p = prepare_output(path, overwrite)
     for name, var in ds.data_vars.items():
         if "units" not in var.attrs:
             raise ValueError(f"output variable {name} has no units attribute")
     if config is not None:
         ds.attrs["config"] = json.dumps(json.loads(ds.attrs.get("config", "{}")) | config, sort_keys=True, default=str)
-    if p.exists():
-        shutil.rmtree(p)
-    with warnings.catch_warnings():  # consolidated metadata: a zarr-python extension that xarray reads fast
-        warnings.filterwarnings("ignore", message="Consolidated metadata is currently not part")
-        ds.to_zarr(p, mode="w", zarr_format=3, consolidated=True)
+    ds.attrs[MARKER] = "run"
+    tmp = p.with_name(f"{p.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        with warnings.catch_warnings():  # consolidated metadata: a zarr-python extension that xarray reads fast
+            warnings.filterwarnings("ignore", message="Consolidated metadata is currently not part")
+            ds.to_zarr(tmp, mode="w-", zarr_format=3, consolidated=True)
+        if p.exists():  # an own store (prepare_output): moved aside, then removed once the new one is in place
+            old = p.with_name(f"{p.name}.old-{os.getpid()}")
+            os.replace(p, old)
+            os.replace(tmp, p)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, p)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
     return p

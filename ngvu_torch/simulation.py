@@ -25,6 +25,9 @@ from .integrate.splitting import single_thread
 from .models import RunRequest, RunResult, get_model
 
 
+MAX_RECORDS = 10**8  # record points of one run: beyond, the record arrays alone outgrow any memory
+
+
 def record_grid(duration_s: float, record_dt_ms: float, grain_ms: float, grain_name: str = "the step") -> int:
     """Number of record intervals of a run; validates the grid. ``record_dt_ms`` must be a positive
     multiple of the model's ``grain_ms`` (its step or exchange window, ``grain_name``)."""
@@ -32,6 +35,9 @@ def record_grid(duration_s: float, record_dt_ms: float, grain_ms: float, grain_n
         raise ConfigError(f"duration_s = {duration_s!r}: must be a finite number > 0 s")
     if not (isinstance(record_dt_ms, (int, float)) and math.isfinite(record_dt_ms) and record_dt_ms > 0):
         raise ConfigError(f"record_dt_ms = {record_dt_ms!r}: must be a finite number > 0 ms")
+    if duration_s / (record_dt_ms * 1e-3) > MAX_RECORDS:
+        raise ConfigError(f"--duration {duration_s:g} s / --record-dt {record_dt_ms:g} ms: more than {MAX_RECORDS:.0e} "
+                          "records; record less often or split the run")
     ratio = record_dt_ms / grain_ms
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         raise ConfigError(f"--record-dt {record_dt_ms:g} ms must be a positive multiple of {grain_name} "

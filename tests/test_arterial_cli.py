@@ -24,7 +24,9 @@ def test_cli_writes_the_contract_store_and_plots(tmp_path, capsys):
         assert name in ds and "units" in ds[name].attrs
     assert ds.outlet.values.tolist() == [8, 10, 13, 15, 16, 23, 24, 29, 30, 32, 33, 35, 37]
     np.testing.assert_allclose(ds.q0_vessel37.values, ds.mean_outlet_flow.sel(outlet=37).values)
-    assert ds.beats.values.tolist() == [2, 2] and ds.status.values.tolist() == [0, 0]
+    # 2 beats do not reach tol 1e-2: the beat is stored with the non-fatal status 5 (not_periodic)
+    assert ds.beats.values.tolist() == [2, 2] and ds.status.values.tolist() == [5, 5]
+    assert not ds.converged.values.any()
     assert "arterial.qmax" in ds.attrs["config"]
     assert (tmp_path / "art_pressure.png").stat().st_size > 1000
     assert (tmp_path / "art_flow.png").stat().st_size > 1000
@@ -34,7 +36,8 @@ def test_cli_writes_the_contract_store_and_plots(tmp_path, capsys):
 @pytest.mark.parametrize("args, message", [
     (["--set", "arterial.cfl=1.5"], "arterial.cfl = 1.5"),
     (["--set", "arterial.rho"], "expected SUBMODEL.NAME=VALUE"),
-    (["--cells-per-cm", "-1"], "cells_per_cm = -1.0"),
+    (["--cells-per-cm", "-1"], "--cells-per-cm -1: allowed 0.001 ... 100"),
+    (["--beats", "0"], "--beats 0: allowed 1 ... 10000"),
     (["--members", "0"], "--members 0"),
     (["--windkessel", "nope"], "missing column"),
     (["--inflow", "/nonexistent.csv"], "inflow file /nonexistent.csv: file not found"),

@@ -171,7 +171,7 @@ def test_capillary_radius_input_resolves_the_flow_and_flags_bad_members(capillar
     (dict(options={"grid": 1}), r"options: grid = 1; allowed: an integer >= 2"),
     (dict(options={"hill": "yes"}), r"options: hill = 'yes'; allowed: true, false"),
     (dict(options={"dt": 0.1}), r"unknown option\(s\) dt of model capillary"),
-    (dict(inputs={"radius_um": 0.3}), r"inputs\['radius_um'\]: member 0 segment 0 = 0.3 um; allowed: > 0.55 um"),
+    (dict(inputs={"radius_um": 0.3}), r"inputs\['radius_um'\]: member 0 segment 1 \(numbered from 1\) = 0.3 um; allowed: > 0.55 um"),
     (dict(inputs={"radius_um": [1.0, 2.0]}), r"inputs\['radius_um'\]: shape \(2,\)"),
     (dict(per_member={"micro.q0": [0.4]}), "per_member: model capillary shares its micro parameters"),
     (dict(record_dt_ms=150.0), "must be a positive multiple of the oxygen step 100 ms"),

@@ -163,7 +163,10 @@ def test_store_of_other_spec_refused_unless_overwrite(toy, capsys, monkeypatch):
     (toy / "plain.zarr").mkdir()
     (toy / "plain.zarr" / "data.txt").write_text("not zarr")
     assert main(["ensemble", str(toy / "spec.toml"), "--out", str(toy / "plain.zarr"), "--no-progress"]) == 2
-    assert "is not a zarr store; use --overwrite" in capsys.readouterr().err
+    assert "is not a store written by ngvu-torch" in capsys.readouterr().err
+    assert main(["ensemble", str(toy / "spec.toml"), "--out", str(toy / "plain.zarr"), "--overwrite",
+                 "--no-progress"]) == 2
+    assert "it is never removed, not even with --overwrite" in capsys.readouterr().err
     assert (toy / "plain.zarr" / "data.txt").exists()
     # the model refuses the request in the first chunk (toy: record interval not a multiple of dt)
     bad = load_spec(toy / "spec.toml", out=str(toy / "refused.zarr"))

@@ -63,8 +63,8 @@ def test_small_secomb_file_reads(tmp_path):
 
 @pytest.mark.parametrize("kw, words", [
     ({"to": "7"}, ["segment 2", "node 7", "missing"]),
-    ({"d1": "0.0"}, ["segment 0", "radius"]),
-    ({"d1": "-4.0"}, ["segment 0", "radius"]),
+    ({"d1": "0.0"}, ["segment 1 (numbered from 1)", "radius 0.0 m"]),
+    ({"d1": "-4.0"}, ["segment 1 (numbered from 1)", "radius -2e-06 m"]),
     ({"x3": "130."}, ["node 2", "outside the box"]),
 ])
 def test_bad_network_files_are_rejected_naming_the_culprit(tmp_path, kw, words):

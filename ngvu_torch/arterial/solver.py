@@ -392,14 +392,17 @@ def beat(model: ArterialModel, loop: BeatLoop, tol: float, min_beats: int = 2) -
 
 
 def result(model: ArterialModel, loop: BeatLoop) -> ArterialResult:
-    """The last beat of every member and its bookkeeping (see :class:`ArterialResult`)."""
+    """The last beat of every member and its bookkeeping (see :class:`ArterialResult`); a member that
+    finished its beats without converging gets the non-fatal status NOT_PERIODIC."""
     S, T = loop.samples, model.period
+    status = torch.where((loop.status == st.OK) & ~loop.converged.cpu(),
+                         torch.tensor(st.NOT_PERIODIC, dtype=torch.int8), loop.status)
     t_total = loop.n_beats.to(torch.float64) * T
     return ArterialResult(
         time=np.arange(S) * T / S, flow=loop.flow, pressure=loop.pressure,
         outlet_vessels=(model.net.terminals + 1).numpy(), mean_outlet_flow=loop.mean_outlet_flow,
         q0_vessel37=loop.mean_outlet_flow[:, loop.t37], q0_vessel37_from_start=loop.vol37.cpu() / t_total,
-        beats=loop.n_beats, converged=loop.converged, rel_change=loop.rel_change, status=loop.status,
+        beats=loop.n_beats, converged=loop.converged, rel_change=loop.rel_change, status=status,
         steps_per_beat=loop.steps, cfl_max=loop.cfl_max.cpu(), history=loop.history)
 
 

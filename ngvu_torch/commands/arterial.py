@@ -17,10 +17,15 @@ from ..arterial.inflow import TabulatedInflow
 from ..arterial.network import load_network, path_to
 from ..arterial.solver import SITES, simulate
 from ..backend import DTYPES, parse_dtype
-from ..errors import ConfigError
-from ..outputs import check_out_path, dataset, write_dataset
+from ..errors import check_range
+from ..integrate import status as st
+from ..outputs import add_out, dataset, prepare_output, write_dataset
 from ..params import load_params, parse_overrides
 
+# allowed ranges of the options: beats and members as far as a run stays feasible, tol a relative change,
+# cells per cm up to 100 (0.1 mm cells: the CFL step then takes ~10^5 steps per beat), samples per beat
+LIMITS = {"beats": (1, 10_000), "tol": (1e-15, 1.0), "cells_per_cm": (1e-3, 100.0), "members": (1, 10_000),
+          "samples": (4, 100_000)}
 HELP = "1D-0D arterial network (37 vessels, RCR outlets) run to a periodic beat; Q0 at vessel 37"
 
 
@@ -33,7 +38,7 @@ def add_arguments(p) -> None:
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="parameter override, e.g. arterial.qmax=400 (see params/arterial.toml)")
     p.add_argument("--members", type=int, default=1, metavar="M", help="identical members run as one batch")
-    p.add_argument("--out", required=True, metavar="PATH.zarr", help="output zarr store")
+    add_out(p, "output zarr store PATH.zarr")
     p.add_argument("--plot", action="store_true", help="also write PNGs of pressure and flow along the path to "
                                                        "vessel 37 next to the store")
     p.add_argument("--network", metavar="CSV", help="network table (default: the packaged 37-vessel network)")
@@ -49,10 +54,13 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    out = check_out_path(args.out)
+    out = prepare_output(args.out, args.overwrite)
     dtype = parse_dtype(args.dtype, "--dtype")
-    if args.members < 1:
-        raise ConfigError(f"--members {args.members!r}: must be >= 1")
+    for flag, value, (lo, hi) in (("--beats", args.beats, LIMITS["beats"]), ("--tol", args.tol, LIMITS["tol"]),
+                                  ("--cells-per-cm", args.cells_per_cm, LIMITS["cells_per_cm"]),
+                                  ("--members", args.members, LIMITS["members"]),
+                                  ("--samples", args.samples, LIMITS["samples"])):
+        check_range(flag, value, lo, hi)
     overrides = parse_overrides(args.set)
     load_params(["arterial"], overrides=overrides)  # validates --set before any work
     net = load_network(args.network, args.windkessel)
@@ -65,11 +73,11 @@ def run(args) -> int:
               "members": args.members, "network": net.source, "windkessel": args.windkessel,
               "inflow": args.inflow or "half sine", "init": args.init, "dtype": args.dtype,
               "parameters": load_params(["arterial"], overrides=overrides).resolved()}
-    write_dataset(ds, out, config)
+    write_dataset(ds, out, config, overwrite=args.overwrite)
     q0 = r.q0_vessel37.cpu().numpy()
     print(f"ngvu arterial: {out}: Q0 vessel 37 = {q0.mean():.4f} cm^3/s (last-beat mean), "
           f"beats {r.beats.tolist()}, converged {r.converged.tolist()}, "
-          f"last change {float(r.rel_change.max()):.2e}")
+          f"last change {float(r.rel_change.max()):.2e}" + st.summary(r.status))
     if not bool(r.converged.all()):
         print(f"ngvu arterial: warning: not periodic to tol {args.tol} within {args.beats} beats")
     if args.plot:
@@ -103,7 +111,8 @@ def to_dataset(r, net) -> xr.Dataset:
 
 
 def plot_path(ds: xr.Dataset, net, out: Path) -> list[Path]:
-    """PNGs of pressure and flow (member 0) at the sites along aorta -> vertebral -> vessel 37."""
+    """PNGs of pressure and flow (member 0) at the sites along aorta -> vertebral -> vessel 37; the title
+    names the non-zero statuses (e.g. not_periodic)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -121,6 +130,7 @@ def plot_path(ds: xr.Dataset, net, out: Path) -> list[Path]:
             ax.set_xlabel("t (s)")
         np.atleast_1d(axes)[0].set_ylabel(label)
         np.atleast_1d(axes)[0].legend(fontsize=7)
+        fig.suptitle(f"member 0 of {ds.sizes['member']}{st.summary(ds.status.values)}", fontsize=8)
         fig.tight_layout()
         f = out.parent / f"{out.stem}_{name}.png"
         fig.savefig(f, dpi=110)

@@ -8,25 +8,35 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import ConfigError
+from ..integrate import status as st
+from ..micro.network import read_network
 from ..outputs import write_dataset
 from .synapse import add_common, check_common, command_config, simulate_args, summary_line
 
 HELP = "full 0D NGVU unit (synapse, astrocyte, SMC/EC, NO, wall) -> radius R(t), zarr (member, unit, time)"
 PRESET_MODELS = {"paper": "unit", "seed": "unit", "dormanns2015": "vascular", "dormanns2016": "vascular"}
+# --radius-um: (0, 50] um spans the vessels of a unit, capillaries (2-5 um, the paper's 4.5 um) up to the
+# penetrating arterioles of the Dormanns models (R0_pas 20 um); larger radii are pial arteries, which the 0D
+# unit does not describe, and made the stiff wall integrate for minutes.
+RADIUS_MAX_UM = 50.0
 
 
 def add_arguments(p) -> None:
     add_common(p, tuple(PRESET_MODELS), duration=1.0, record_dt_ms=50.0)
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--radius-um", type=float, help="initial (segment) radius of every unit in um (default 4.5)")
+    src.add_argument("--radius-um", type=float, help=f"initial (segment) radius of every unit in um, in "
+                     f"(0, {RADIUS_MAX_UM:g}] (default 4.5)")
     src.add_argument("--network", metavar="PATH",
                      help="Secomb network.dat or DGF file: one unit per segment, radius from the file")
     p.add_argument("--plot", action="store_true", help="PNGs of the radius and Ca traces next to the store")
 
 
-def plot(ds, out: Path) -> list[Path]:
-    """Radius and Ca traces of member 0 (every unit), PNGs next to the store."""
+def plot(ds, out: Path, radii_um, title: str) -> list[Path]:
+    """Radius and Ca traces of member 0 (one line per unit, legend up to 10 units), PNGs next to the store;
+    the radius panel has a dashed line at each segment (initial) radius ``radii_um`` [units]."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -35,10 +45,17 @@ def plot(ds, out: Path) -> list[Path]:
     paths = []
     for names, stem in ((("radius",), "radius"), (("ca_astro", "ca_smc", "ca_ec"), "calcium")):
         names = [n for n in names if n in ds]
-        fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.4 * len(names)), sharex=True, squeeze=False)
+        fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.4 * len(names) + 0.5), sharex=True, squeeze=False)
         for ax, n in zip(axes[:, 0], names):
-            ax.plot(ds.time, ds[n].isel(member=0).T, lw=0.8)
-            ax.set_ylabel(f"{n} ({ds[n].attrs['units']})")
+            for u in range(ds.sizes["unit"]):
+                ax.plot(ds.time, ds[n].isel(member=0, unit=u), lw=0.8, label=f"unit {u}")
+            if n == "radius":
+                for i, r in enumerate(np.unique(np.asarray(radii_um, dtype=float))):
+                    ax.axhline(r, ls="--", lw=0.8, color="0.4", label="segment radius" if i == 0 else None)
+            ax.set_ylabel(f"{ds[n].attrs.get('long_name', n)}\n({ds[n].attrs['units']})", fontsize=8)
+            if ds.sizes["unit"] <= 10 or n == "radius":
+                ax.legend(fontsize=7, loc="best", ncol=2)
+        axes[0, 0].set_title(title, fontsize=9)
         axes[-1, 0].set_xlabel("time (s)")
         fig.tight_layout()
         path = out.with_name(f"{out.stem}_{stem}.png")
@@ -51,16 +68,18 @@ def plot(ds, out: Path) -> list[Path]:
 def run(args) -> int:
     check_common(args, tuple(PRESET_MODELS))
     if args.network:
-        layout = {"network": args.network}
+        net = read_network(args.network)
+        layout, radii = {"network": net}, net.radii_um
     else:
         r = 4.5 if args.radius_um is None else args.radius_um
-        if not r > 0:
-            raise ConfigError(f"--radius-um {r}: must be > 0 um")
-        layout = {"n_units": args.units, "inputs": {"radius_um": r}}
+        if not 0 < r <= RADIUS_MAX_UM:
+            raise ConfigError(f"--radius-um {r:g}: allowed 0 < R <= {RADIUS_MAX_UM:g} um (capillary to arteriole)")
+        layout, radii = {"n_units": args.units, "inputs": {"radius_um": r}}, [r]
     ds = simulate_args(PRESET_MODELS[args.preset], args, **layout)
-    out = write_dataset(ds, args.out, command_config("cell", args))
+    out = write_dataset(ds, args.out, command_config("cell", args), overwrite=args.overwrite)
     msg = summary_line(out, ds, args)
     if args.plot:
-        msg += "; plots " + ", ".join(str(p) for p in plot(ds, out))
+        title = f"ngvu cell, preset {args.preset}, member 0" + st.summary(ds.status.values)
+        msg += "; plots " + ", ".join(str(p) for p in plot(ds, out, radii, title))
     print(msg)
     return 0

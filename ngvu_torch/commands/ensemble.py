@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
+
 from ..ensemble.runner import run_ensemble
 from ..backend import DTYPES
 from ..ensemble.spec import load_spec
-from ..errors import ConfigError
+from ..errors import check_range
 
+MAX_MEMBERS = 10**8  # --members: the design [members, params] is sampled in memory at once
 HELP = "run or resume an ensemble spec (ensembles/*.toml) into a zarr store"
 
 
@@ -22,13 +25,19 @@ def add_arguments(p) -> None:
     p.add_argument("--dtype", choices=tuple(DTYPES), help="floating-point type (overrides the spec)")
     p.add_argument("--compile", choices=("auto", "yes", "no"),
                    help="torch.compile the model (overrides the spec; auto: the rule of ngvu cell/synapse)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing store made by another spec")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing store written by ngvu-torch (e.g. of another spec; nothing else is "
+                        "ever removed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers {args.workers!r} must be >= 1")
+    if args.members is not None:
+        check_range("--members", args.members, 1, MAX_MEMBERS, "(the sampled design is made in memory at once)")
+    if args.chunk_size is not None:
+        check_range("--chunk-size", args.chunk_size, 1, MAX_MEMBERS)
+    if args.workers is not None:
+        check_range("--workers", args.workers, 1, os.cpu_count() or 1, "(worker processes, at most the CPU cores)")
     spec = load_spec(args.spec, members=args.members, chunk_size=args.chunk_size, out=args.out,
                      device=args.device, dtype=args.dtype, compile=args.compile)
     summary = run_ensemble(spec, overwrite=args.overwrite, progress=not args.no_progress,

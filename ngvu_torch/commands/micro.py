@@ -11,17 +11,19 @@ import torch
 import xarray as xr
 
 from ..backend import parse_device
-from ..errors import ConfigError
+from ..errors import ConfigError, check_range
 from ..integrate import status
 from ..micro.flow import CoupledFlow, FlowParams
 from ..micro.grid import Grid3D
 from ..micro.network import read_network
 from ..micro.synthetic import synthetic_network
 from ..micro.transport import OxygenParams, OxygenTransport
-from ..outputs import check_out_path, dataset, write_dataset
+from ..outputs import add_out, dataset, prepare_output, write_dataset
 from ..params.loader import load_params, parse_overrides
 from ..units import M_TO_UM, PA_TO_MMHG, m3s_to_cm3s
 
+MAX_GRID = 256  # tissue cells per side: 256^3 unknowns already take GiBs per member
+MAX_MEMBERS = 1024  # members of one run (each holds its tissue fields)
 HELP = "3D-1D capillary network + tissue: pressures, flows, wall shear stress, pO2 (zarr)"
 
 
@@ -32,7 +34,7 @@ def add_arguments(p) -> None:
     p.add_argument("--q0", type=float, metavar="CM3_PER_S", help="root flow of the Murray tree (default 0.46)")
     p.add_argument("--gamma", type=float, help="Murray exponent in [2, 3.5] (default 3)")
     p.add_argument("--mean-pressure-mmhg", type=float, help="mean capillary pressure per component (default 30)")
-    p.add_argument("--grid", type=int, default=32, help="tissue cells per side (default 32)")
+    p.add_argument("--grid", type=int, default=32, help=f"tissue cells per side, 2 ... {MAX_GRID} (default 32)")
     p.add_argument("--oxygen", choices=("steady", "transient"), default="steady")
     p.add_argument("--duration", type=float, default=10.0, help="transient oxygen duration in s (default 10)")
     p.add_argument("--dt", type=float, default=0.1, help="oxygen time step in s (default 0.1)")
@@ -41,33 +43,38 @@ def add_arguments(p) -> None:
     p.add_argument("--radii-scale", type=float, default=1.0, help="factor on all radii (default 1)")
     p.add_argument("--members", type=int, default=1, help="batch members (default 1)")
     p.add_argument("--set", action="append", default=[], metavar="micro.NAME=VALUE", help="parameter override")
-    p.add_argument("--out", required=True, help="output store PATH.zarr")
+    add_out(p)
     p.add_argument("--plot", action="store_true", help="PNGs of the central horizontal slice next to the store")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _params(args):
-    overrides = parse_overrides(args.set)
+    """The micro parameters: ``--set`` first, then ``--q0``/``--gamma``/``--mean-pressure-mmhg`` (each
+    range-checked under its own flag)."""
+    ps = load_params(["micro"], overrides=parse_overrides(args.set))
     for flag, name in (("q0", "q0"), ("gamma", "gamma"), ("mean_pressure_mmhg", "mean_pressure")):
         if getattr(args, flag) is not None:
-            overrides[f"micro.{name}"] = getattr(args, flag)
-    return load_params(["micro"], overrides=overrides)
+            ps = ps.with_values({f"micro.{name}": getattr(args, flag)}, "--" + flag.replace("_", "-"))
+    return ps
 
 
 def _validate(args) -> None:
-    if args.members < 1:
-        raise ConfigError(f"--members {args.members}: need at least 1")
+    check_range("--members", args.members, 1, MAX_MEMBERS)
+    if args.synthetic is not None and args.synthetic < 0:
+        raise ConfigError(f"--synthetic {args.synthetic}: the seed must be an integer >= 0")
+    check_range("--grid", args.grid, 2, MAX_GRID, "tissue cells per side")
     if not (np.isfinite(args.radii_scale) and args.radii_scale > 0):
         raise ConfigError(f"--radii-scale {args.radii_scale}: must be a positive number")
     parse_device(args.device, "--device")
-    if args.oxygen == "transient" and not (args.dt > 0 and args.duration >= args.dt and args.record_dt >= args.dt):
+    if args.oxygen == "transient" and not (np.isfinite(args.duration) and args.dt > 0
+                                           and args.duration >= args.dt and args.record_dt >= args.dt):
         raise ConfigError(f"--duration {args.duration} / --dt {args.dt} / --record-dt {args.record_dt}: "
-                          f"need 0 < dt <= record-dt and dt <= duration")
+                          f"need 0 < dt <= record-dt and dt <= duration (finite)")
 
 
 def run(args) -> int:
-    out = check_out_path(args.out)
+    out = prepare_output(args.out, args.overwrite)
     _validate(args)
     ps = _params(args)
     net = read_network(args.network) if args.network else synthetic_network(args.synthetic or 0)
@@ -89,11 +96,11 @@ def run(args) -> int:
               "duration": args.duration, "dt": args.dt, "device": args.device, "params": ps.resolved(),
               "network_stats": net.stats(),
               "flow_krylov_iterations": sol.iterations, "flow_relative_residual": sol.relative_residual}
-    write_dataset(ds, out, config)
+    write_dataset(ds, out, config, overwrite=args.overwrite)
     if args.plot:
         _plot(ds, out)
     print(f"wrote {out}: {net.n_segments} segments, grid {args.grid}^3, {args.members} member(s); "
-          f"inflows {', '.join(f'{q:.3e}' for q in ds['inflow'].values[0])} cm^3/s")
+          f"inflows {', '.join(f'{q:.3e}' for q in ds['inflow'].values[0])} cm^3/s" + status.summary(ds.status.values))
     return 0
 
 
@@ -142,28 +149,47 @@ def _roles(net, bc) -> np.ndarray:
     return role
 
 
+def near_slice(pos: np.ndarray, seg: np.ndarray, z0: float, half_width: float) -> np.ndarray:
+    """Segments (rows of ``seg``, node indices into ``pos`` [n, 3]) that come within ``half_width`` of
+    the plane ``z = z0`` (same length unit)."""
+    za, zb = pos[seg[:, 0], 2], pos[seg[:, 1], 2]
+    lo, hi = np.minimum(za, zb), np.maximum(za, zb)
+    return (lo <= z0 + half_width) & (hi >= z0 - half_width)
+
+
 def _plot(ds: xr.Dataset, out) -> None:
+    """PNGs of the central z-slice: tissue Darcy speed with the vessels coloured by |velocity|, tissue
+    pO2 with the vessels coloured by their pO2; only the segments within two grid cells of the slice."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
 
     k = ds.sizes["z"] // 2
+    z0 = float(ds["z"][k])
+    dz = float(ds["z"][1] - ds["z"][0]) if ds.sizes["z"] > 1 else np.inf
     base = str(out)[: -len(".zarr")]
     speed = np.sqrt((ds["darcy_velocity"].isel(member=0, z=k) ** 2).sum("axis"))
     po2 = ds["po2_tissue"].isel(member=0, z=k)
+    po2_node = ds["po2_vessel"].isel(member=0)
     if "time" in po2.dims:
-        po2 = po2.isel(time=-1)
+        po2, po2_node = po2.isel(time=-1), po2_node.isel(time=-1)
     pos, seg = ds["node_position"].values, ds["segment_nodes"].values
-    vel = np.abs(ds["velocity"].isel(member=0).values)
-    for name, img, label in (("velocity", speed * 1e3, "tissue Darcy speed (um/s)"), ("po2", po2, "tissue pO2 (mmHg)")):
-        fig, ax = plt.subplots(figsize=(6, 5))
+    near = near_slice(pos, seg, z0, 2 * dz)
+    vessel = {"velocity": (np.abs(ds["velocity"].isel(member=0).values), "vessel |velocity| (mm/s)"),
+              "po2": (po2_node.values[seg].mean(axis=1), "vessel pO2 (mmHg)")}
+    for name, img, label in (("velocity", speed, f"tissue Darcy speed ({ds['darcy_velocity'].attrs['units']})"),
+                             ("po2", po2, "tissue pO2 (mmHg)")):
+        fig, ax = plt.subplots(figsize=(6.5, 5))
         m = ax.pcolormesh(ds["x"], ds["y"], np.asarray(img), shading="auto", cmap="viridis")
         fig.colorbar(m, ax=ax, label=label)
-        lines = ax.scatter(pos[seg].mean(axis=1)[:, 0], pos[seg].mean(axis=1)[:, 1], c=vel, s=12, cmap="magma")
-        for a, b in seg:
-            ax.plot(pos[[a, b], 0], pos[[a, b], 1], color="white", lw=0.8, alpha=0.7)
-        fig.colorbar(lines, ax=ax, label="vessel |velocity| (mm/s)")
-        ax.set(xlabel="x (um)", ylabel="y (um)", title=f"central slice z = {float(ds['z'][k]):.1f} um", aspect="equal")
+        values, vlabel = vessel[name]
+        lines = LineCollection(pos[seg[near]][:, :, :2], array=values[near], cmap="magma", linewidths=2.0)
+        ax.add_collection(lines)
+        fig.colorbar(lines, ax=ax, label=vlabel)
+        ax.set(xlabel="x (um)", ylabel="y (um)", aspect="equal")
+        ax.set_title(f"slice z = {z0:.1f} um; {int(near.sum())} of {len(seg)} segments within {2 * dz:.1f} um",
+                     fontsize=9)
         fig.savefig(f"{base}_{name}.png", dpi=120, bbox_inches="tight")
         plt.close(fig)

@@ -4,17 +4,18 @@ from __future__ import annotations
 
 from ..backend import DTYPES, parse_device, parse_dtype
 from ..cell.synapse import SynapseModel
-from ..errors import ConfigError
+from ..errors import ConfigError, check_range
 from ..integrate import status as st
-from ..outputs import check_out_path, write_dataset
+from ..outputs import add_out, prepare_output, write_dataset
 from ..simulation import simulate
 
+MAX_UNITS = 10**7  # units of one run: about 1 GiB of float64 state per 10^6 synapse units
 HELP = "quadripartite synapse (HH boutons, release, spine, astrocyte) -> zarr (member, unit, time)"
 
 
 def add_common(p, presets, duration: float, record_dt_ms: float) -> None:
     """Options shared by ``ngvu synapse`` and ``ngvu cell``."""
-    p.add_argument("--units", type=int, default=1, help="units (default 1)")
+    p.add_argument("--units", type=int, default=1, help=f"units, 1 ... {MAX_UNITS:.0e} (default 1)")
     p.add_argument("--duration", type=float, default=duration, help=f"simulated seconds (default {duration})")
     p.add_argument("--preset", default="paper", help=f"{' | '.join(presets)} (default paper)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
@@ -27,7 +28,7 @@ def add_common(p, presets, duration: float, record_dt_ms: float) -> None:
                    help="parameter override by dotted name, e.g. astrocyte.v_beta=0.3 (repeatable)")
     p.add_argument("--compile", choices=("auto", "yes", "no"), default="auto",
                    help="torch.compile the step (auto: for runs of more than 1e5 synapse steps)")
-    p.add_argument("--out", required=True, help="output store PATH.zarr")
+    add_out(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -35,13 +36,12 @@ def check_common(args, presets) -> None:
     """Validate the shared options before any work."""
     if args.preset not in presets:
         raise ConfigError(f"--preset {args.preset!r}: allowed {', '.join(presets)}")
-    if args.units < 1:
-        raise ConfigError(f"--units {args.units}: must be >= 1")
+    check_range("--units", args.units, 1, MAX_UNITS)
     if not args.duration > 0:
         raise ConfigError(f"--duration {args.duration}: must be > 0 s")
     parse_dtype(args.dtype, "--dtype")
     parse_device(args.device, "--device")
-    check_out_path(args.out)
+    prepare_output(args.out, args.overwrite)
 
 
 def simulate_args(model: str, args, **kw):
@@ -56,18 +56,15 @@ def command_config(command: str, args) -> dict:
 
 
 def summary_line(out, ds, args) -> str:
-    """``wrote PATH: N units, T s, preset P`` and the members that failed or hit the nNOS pole."""
-    codes = ds.status.values
-    n_bad = int(((codes != st.OK) & (codes != st.NO_POLE)).sum())
-    n_pole = int((codes == st.NO_POLE).sum())
+    """``wrote PATH: N units, T s, preset P`` and every non-zero status with its count and meaning."""
     return (f"wrote {out}: {ds.sizes['unit']} units, {args.duration} s, preset {args.preset}"
-            + (f", {n_bad} member(s) failed" if n_bad else "") + (f", {n_pole} member(s) no_pole" if n_pole else ""))
+            + st.summary(ds.status.values))
 
 
 def run(args) -> int:
     check_common(args, SynapseModel.presets)
     ds = simulate_args("synapse", args, n_units=args.units)
-    write_dataset(ds, args.out, command_config("synapse", args))
+    write_dataset(ds, args.out, command_config("synapse", args), overwrite=args.overwrite)
     print(summary_line(args.out, ds, args))
     return 0
 

@@ -90,17 +90,20 @@ class EnsembleSummary:
     chunks_skipped: int
     wall_s: float
     phases: dict[str, float] = field(default_factory=dict)
+    repaired: dict[int, list[str]] = field(default_factory=dict)  # damaged chunk -> variables, recomputed
+    statuses: list[int] = field(default_factory=list)  # every member's code
 
     @property
     def failed(self) -> int:
-        return sum(n for k, n in self.status_counts.items() if k not in (st.NAMES[st.OK], st.NAMES[st.NO_POLE]))
+        return int(st.fatal(torch.as_tensor(self.statuses, dtype=torch.int8)).sum())
 
     def text(self) -> str:
-        counts = ", ".join(f"{k} {n}" for k, n in self.status_counts.items())
+        counts = f"ok {self.status_counts.get(st.NAMES[st.OK], 0)}" + st.summary(self.statuses)
         busy = sum(self.phases.values())
         share = ", ".join(f"{k} {100 * v / busy:.1f} %" for k, v in self.phases.items()) if busy else "-"
+        repaired = "".join(f"; recomputed damaged chunk {c} ({', '.join(v)})" for c, v in self.repaired.items())
         return (f"{self.path}: {self.members} members ({counts}); chunks run {self.chunks_run}, "
-                f"already complete {self.chunks_skipped}; wall {self.wall_s:.2f} s (chunk time: {share})")
+                f"already complete {self.chunks_skipped}{repaired}; wall {self.wall_s:.2f} s (chunk time: {share})")
 
 
 def run_ensemble(spec, *, overwrite: bool = False, progress: bool = True, workers: int | None = None,
@@ -109,12 +112,18 @@ def run_ensemble(spec, *, overwrite: bool = False, progress: bool = True, worker
     start = time.perf_counter()
     model, params = spec.load()
     with contextlib.ExitStack() as stack:
+        stack.enter_context(EnsembleStore(spec.out).lock())  # before prepare: --overwrite removes the store
         client = None
         if workers or scheduler:
             from .distributed import dask_client
 
             client = stack.enter_context(dask_client(workers, scheduler))  # connect before writing
         store = EnsembleStore.prepare(spec, model, lambda: sample(spec), overwrite=overwrite)
+        report = store.verify()
+        if report.missing_variables:
+            raise ConfigError(f"--out {store.path}: {'; '.join(report.problems()[:len(report.missing_variables)])}; "
+                              "a lost array cannot be refilled chunk by chunk: rebuild the store with --overwrite")
+        store.mark_incomplete(report.damaged)
         todo = store.incomplete_chunks()
         if client is not None:
             from .distributed import run_chunks_dask
@@ -128,11 +137,11 @@ def run_ensemble(spec, *, overwrite: bool = False, progress: bool = True, worker
             if store.created and len(store.incomplete_chunks()) == spec.n_chunks:
                 shutil.rmtree(store.path)
             raise
-    store.consolidate()
-    codes = Counter(int(c) for c in store.statuses())
-    counts = {STATUS_FLAGS.get(c, f"code {c}"): n for c, n in sorted(codes.items())}
+        store.consolidate()
+    codes = store.statuses()
+    counts = {STATUS_FLAGS.get(c, f"code {c}"): n for c, n in sorted(Counter(codes.tolist()).items())}
     return EnsembleSummary(str(spec.out), spec.members, counts, len(todo), spec.n_chunks - len(todo),
-                           time.perf_counter() - start, phases)
+                           time.perf_counter() - start, phases, report.damaged, codes.tolist())
 
 
 def _size(sl: slice) -> int:

@@ -26,6 +26,7 @@ A spec file (``ensembles/*.toml``) has top-level keys and five optional tables::
     dt_ms = 10.0
     [sampler]                    # montecarlo | lhs | sobol | saltelli
     method = "lhs"
+    replicates = 2               # noise seeds per parameter point (members = points x replicates)
     [params."astrocyte.v_beta"]  # uncertain parameters (see sampling.Distribution)
     dist = "uniform"
     low = 0.1
@@ -64,7 +65,7 @@ from .sampling import SAMPLERS, Distribution, parse_distribution
 _TOP = {"model", "preset", "duration_s", "dt_ms", "n_units", "members", "seed", "chunk_size", "device",
         "dtype", "out", "compile", "options", "set", "inputs", "record", "sampler", "params", "qoi"}
 _RECORD = {"variables", "dt_ms"}
-_SAMPLER = {"method", "scramble", "second_order", "base_samples"}
+_SAMPLER = {"method", "scramble", "second_order", "base_samples", "replicates"}
 LAYOUT_KEYS = ("chunk_size", "out")  # how a run is laid out, not what it computes (not hashed)
 
 
@@ -103,6 +104,7 @@ class EnsembleSpec:
     second_order: bool
     params: tuple[ParamSpec, ...]
     qois: tuple[QoI, ...]
+    replicates: int = 1  # members per parameter point (consecutive members, own noise each)
     compile: bool = False  # resolved from "auto" | true | false
     options: dict = field(default_factory=dict)  # model options, validated by the model
     resolved_params: dict = field(repr=False, default_factory=dict)
@@ -140,7 +142,8 @@ class EnsembleSpec:
             "options": dict(self.options), "set": dict(self.fixed),
             "inputs": {k: list(v) for k, v in self.inputs.items()},
             "record": {"variables": list(self.record), "dt_ms": self.record_dt_ms},
-            "sampler": {"method": self.sampler, "scramble": self.scramble, "second_order": self.second_order},
+            "sampler": {"method": self.sampler, "scramble": self.scramble, "second_order": self.second_order,
+                        "replicates": self.replicates},
             "params": {p.name: {**p.dist.as_dict(), "per": p.per, "unit": p.unit} for p in self.params},
             "qoi": {q.name: q.as_dict() for q in self.qois},
             "parameter_values": self.resolved_params,
@@ -266,6 +269,7 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
     base = _get(samp, "base_samples", int, sw)
     if base is not None and method != "saltelli":
         raise ConfigError(f"{sw}: base_samples = {base!r} applies to method = 'saltelli' only")
+    replicates = _positive(_get(samp, "replicates", int, sw, 1), "replicates", sw, integer=True)
 
     pspecs = []
     known = set(params)  # (ParamSet's ``in`` raises ConfigError for an unknown name)
@@ -299,7 +303,12 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
         base = None
     else:
         members = _get(doc, "members", int, w)
-    members = _members(method, members, base, len(pspecs), second_order, w)
+    if members is not None and replicates > 1:
+        if not (isinstance(members, int) and members > 0 and members % replicates == 0):
+            raise ConfigError(f"{w}: members = {members!r} is not a positive multiple of sampler.replicates = "
+                              f"{replicates}")
+        members //= replicates  # the parameter points
+    members = _members(method, members, base, len(pspecs), second_order, w) * replicates
     chunk_size = chunk_size if chunk_size is not None else _get(doc, "chunk_size", int, w, min(members, 256))
     chunk_size = _positive(chunk_size, "chunk_size", w, integer=True)
 
@@ -336,7 +345,7 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
         members=members, seed=seed, chunk_size=chunk_size, device=device, dtype=dtype, out=out,
         fixed={k: float(v) for k, v in fixed.items()}, inputs=inputs, record=tuple(record), record_dt_ms=record_dt,
         sampler=method, scramble=scramble, second_order=second_order, params=tuple(pspecs), qois=tuple(qois),
-        compile=compile, options=options, resolved_params={k: v["value"] for k, v in params.resolved().items()},
+        replicates=replicates, compile=compile, options=options, resolved_params={k: v["value"] for k, v in params.resolved().items()},
     )
 
 

@@ -4,38 +4,28 @@ For every recorded variable x [member, unit, time]: the ensemble mean, standard 
 (population) and the 5/50/95 % quantiles across members, per unit and time; the printed table gives
 them at the last time (pooled over units). For every QoI: mean, std and quantiles, and a histogram; for a Saltelli store, the first-order and
 total Sobol' indices of every per-member QoI (:mod:`ngvu_torch.uq.sensitivity`).
-Failed members (status != 0) are excluded and counted. PNGs go next to the store:
+Failed members (fatal status) are excluded and counted. The store is read by
+:func:`.store.open_checked`: one that fails its integrity check is refused unless ``allow_incomplete``,
+and then its missing members are listed. PNGs go next to the store:
 ``<store>.<variable>.png`` (mean line, +-std band, 5-95 % band, one panel per unit up to 4) and
 ``<store>.qoi.png`` (one histogram per QoI).
 """
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import numpy as np
+import torch
 import xarray as xr
 
 from ..errors import ConfigError
 from ..integrate import status as st
-from .store import STATUS_FLAGS
+from .store import open_checked
+
 
 QUANTILES = (0.05, 0.5, 0.95)
 MAX_PANELS = 4
-
-
-def open_store(path) -> xr.Dataset:
-    """The ensemble store at ``path`` as an xarray Dataset (ConfigError if it is none)."""
-    p = Path(path)
-    if not (p / "zarr.json").is_file():
-        raise ConfigError(f"STORE {path}: no zarr store found")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ds = xr.open_zarr(p)
-    if ds.attrs.get("ngvu_ensemble") != "ready":
-        raise ConfigError(f"STORE {path}: not a complete ngvu ensemble store (run ngvu ensemble first)")
-    return ds
 
 
 def _stats(x: xr.DataArray, dim) -> dict[str, xr.DataArray]:
@@ -45,15 +35,17 @@ def _stats(x: xr.DataArray, dim) -> dict[str, xr.DataArray]:
     return out
 
 
-def summarize(path, plot: bool = False) -> tuple[str, list[Path]]:
+def summarize(path, plot: bool = False, allow_incomplete: bool = False) -> tuple[str, list[Path]]:
     """Text summary of the store at ``path`` and, with ``plot``, the PNG files written."""
-    ds = open_store(path)
+    ds = open_checked(path, allow_incomplete)
     status = ds["status"].load()
-    ok = (status == st.OK) | (status == st.NO_POLE)  # NO_POLE: valid outputs (status.py)
-    counts = {STATUS_FLAGS.get(int(c), str(int(c))): int((status == c).sum()) for c in np.unique(status)}
-    lines = [f"{path}: model {ds.attrs.get('model')}, {ds.sizes['member']} members ("
-             + ", ".join(f"{k} {n}" for k, n in counts.items()) + ")"]
-    good = ds.isel(member=np.flatnonzero(ok.values)) if int(ok.sum()) else None
+    ok = ~st.fatal(torch.as_tensor(status.values))  # NO_POLE, NOT_PERIODIC: valid outputs (status.py)
+    lines = [f"{path}: model {ds.attrs.get('model')}, {ds.sizes['member']} members (ok {int((status == st.OK).sum())}"
+             + st.summary(status.values) + ")"]
+    if ds.attrs["ngvu_missing_members"]:
+        lines.append(f"incomplete store, {len(ds.attrs['ngvu_missing_members'])} member(s) missing and left out: "
+                     + "; ".join(ds.attrs["ngvu_store_problems"]))
+    good = ds.isel(member=np.flatnonzero(ok.numpy())) if int(ok.sum()) else None
     recorded = [v for v in ds.data_vars if ds[v].dims == ("member", "unit", "time")]
     qois = [v for v in ds.data_vars if "qoi" in ds[v].attrs]
     head = f"{'':24s} {'units':>8s} {'mean':>11s} {'std':>11s} " + " ".join(f"{f'q{round(100*p):02d}':>11s}"
@@ -106,7 +98,8 @@ def _plot(path: Path, ds: xr.Dataset, recorded, qois) -> list[Path]:
             ax.fill_between(t, s["mean"][u] - s["std"][u], s["mean"][u] + s["std"][u], alpha=0.4, label="mean +- std")
             ax.plot(t, s["mean"][u], lw=1.2, label="mean")
             ax.set_ylabel(f"unit {u}\n[{ds[v].attrs.get('units', '')}]")
-        axes[0, 0].set_title(f"{ds[v].attrs.get('long_name', v)} ({ds.sizes['member']} members)")
+        axes[0, 0].set_title(f"{ds[v].attrs.get('long_name', v)} ({ds.sizes['member']} members"
+                             f"{st.summary(ds['status'].values)})", fontsize=9)
         axes[0, 0].legend(fontsize=7, loc="best")
         axes[-1, 0].set_xlabel("time [s]")
         files.append(_save(fig, stem.with_name(f"{stem.name}.{v}.png")))
@@ -114,11 +107,24 @@ def _plot(path: Path, ds: xr.Dataset, recorded, qois) -> list[Path]:
         fig, axes = plt.subplots(1, len(qois), figsize=(3.2 * len(qois), 2.8), squeeze=False)
         for ax, v in zip(axes[0], qois):
             x = ds[v].values.ravel()
-            ax.hist(x[np.isfinite(x)], bins="auto")
+            _histogram(ax, x[np.isfinite(x)])
             ax.set_xlabel(f"{v} [{ds[v].attrs.get('units', '')}]")
         axes[0, 0].set_ylabel("count")
         files.append(_save(fig, stem.with_name(f"{stem.name}.qoi.png")))
     return files
+
+
+def _histogram(ax, x: np.ndarray) -> None:
+    """Histogram of ``x``; a constant ``x`` (where ``bins="auto"`` gives a meaningless axis) is one bar
+    at its value, with that value as the only tick and in the panel title."""
+    if x.size and np.ptp(x) == 0:
+        half = max(abs(float(x[0])) * 0.05, 1e-12)
+        ax.bar([x[0]], [x.size], width=half)
+        ax.set_xlim(x[0] - 2 * half, x[0] + 2 * half)
+        ax.set_xticks([x[0]], [f"{x[0]:.6g}"])
+        ax.set_title(f"constant: all {x.size} = {x[0]:.6g}", fontsize=8)
+    else:
+        ax.hist(x, bins="auto")
 
 
 def _save(fig, path: Path) -> Path:

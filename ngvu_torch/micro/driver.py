@@ -129,8 +129,9 @@ class CapillaryDriver(DriverBase):
             bad = ~(r_um > MIN_RADIUS_UM)
             if bool(bad.any()):
                 m, e = (int(k) for k in torch.nonzero(bad)[0])
-                raise ConfigError(f"inputs['radius_um']: member {m} segment {e} = {float(r_um[m, e])!r} um; allowed: "
-                                  f"> {MIN_RADIUS_UM} um (Pries viscosity law: diameters > 1.1 um)")
+                raise ConfigError(f"inputs['radius_um']: member {m} segment {e + 1} (numbered from 1) = "
+                                  f"{float(r_um[m, e])!r} um; allowed: > {MIN_RADIUS_UM} um (Pries viscosity law: "
+                                  "diameters > 1.1 um)")
             radii = r_um * UM_TO_M
         else:
             radii = torch.as_tensor(net.radii)[None].repeat(request.members, 1)

@@ -126,8 +126,8 @@ class CoupledFlow:
         bad = ~torch.isfinite(r) | (r <= 0.55e-6)
         if bool(bad.any()):
             m, e = (int(k) for k in torch.nonzero(bad)[0])
-            raise ConfigError(f"radii: member {m} segment {e} has radius {float(r[m, e]):g} m; the Pries "
-                              f"viscosity law needs diameters > 1.1 um (radius > 0.55 um)")
+            raise ConfigError(f"radii: member {m} segment {e + 1} (numbered from 1) has radius {float(r[m, e]):g} m; "
+                              f"the Pries viscosity law needs diameters > 1.1 um (radius > 0.55 um)")
         return r
 
     def viscosity(self, radii: torch.Tensor) -> torch.Tensor:

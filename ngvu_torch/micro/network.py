@@ -108,8 +108,13 @@ class Network:
 
 
 def validate(net: Network) -> None:
-    """Reject unusable networks with the offending segment/node named (ConfigError)."""
+    """Reject unusable networks with the offending segment/node named (ConfigError); segments are
+    numbered from 1 in the order of the file (the Secomb segment table counts from 1)."""
     where = net.source or "network"
+
+    def seg(i) -> str:
+        return f"segment {int(i) + 1} (numbered from 1)"
+
     n = len(net.nodes)
     if net.nodes.ndim != 2 or net.nodes.shape[1] != 3 or n == 0:
         raise ConfigError(f"{where}: nodes must be an [n, 3] array of coordinates, got shape {net.nodes.shape}")
@@ -122,18 +127,18 @@ def validate(net: Network) -> None:
         raise ConfigError(f"{where}: node {bad[0]} has non-finite coordinates {net.nodes[bad[0]].tolist()}")
     bad = np.flatnonzero((net.edges < 0).any(axis=1) | (net.edges >= n).any(axis=1))
     if bad.size:
-        raise ConfigError(f"{where}: segment {bad[0]} refers to missing node(s) {net.edges[bad[0]].tolist()}"
+        raise ConfigError(f"{where}: {seg(bad[0])} refers to missing node(s) {net.edges[bad[0]].tolist()}"
                           f" (nodes are 0..{n - 1})")
     bad = np.flatnonzero(~(net.radii > 0) | ~np.isfinite(net.radii))
     if bad.size:
-        raise ConfigError(f"{where}: segment {bad[0]} has radius {net.radii[bad[0]]!r} m; radii must be > 0")
+        raise ConfigError(f"{where}: {seg(bad[0])} has radius {float(net.radii[bad[0]])!r} m; radii must be > 0")
     bad = np.flatnonzero(net.edges[:, 0] == net.edges[:, 1])
     if bad.size:
-        raise ConfigError(f"{where}: segment {bad[0]} joins node {net.edges[bad[0], 0]} to itself")
+        raise ConfigError(f"{where}: {seg(bad[0])} joins node {net.edges[bad[0], 0]} to itself")
     length = np.linalg.norm(net.nodes[net.edges[:, 1]] - net.nodes[net.edges[:, 0]], axis=1)
     bad = np.flatnonzero(length <= 0)
     if bad.size:
-        raise ConfigError(f"{where}: segment {bad[0]} has zero length")
+        raise ConfigError(f"{where}: {seg(bad[0])} has zero length")
     outside = ((net.nodes < net.box_lo - _BOX_TOL) | (net.nodes > net.box_hi + _BOX_TOL)).any(axis=1)
     if outside.any():
         i = int(np.flatnonzero(outside)[0])

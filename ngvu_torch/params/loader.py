@@ -206,7 +206,8 @@ class ParamSet(Mapping[str, Param]):
 
 
 def parse_overrides(items: Iterable[str] | Mapping[str, float] | None) -> dict[str, float]:
-    """``["astrocyte.v_beta=0.3", ...]`` -> ``{"astrocyte.v_beta": 0.3}`` (a mapping passes through)."""
+    """``["astrocyte.v_beta=0.3", ...]`` -> ``{"astrocyte.v_beta": 0.3}`` (a mapping passes through); a
+    name given twice is refused."""
     if not items:
         return {}
     if isinstance(items, Mapping):
@@ -217,6 +218,8 @@ def parse_overrides(items: Iterable[str] | Mapping[str, float] | None) -> dict[s
         name = name.strip()
         if not sep or "." not in name:
             raise ConfigError(f"--set {item!r}: expected SUBMODEL.NAME=VALUE, e.g. astrocyte.v_beta=0.3")
+        if name in out:
+            raise ConfigError(f"--set {item!r}: {name} is already set (to {out[name]!r}); give each name once")
         try:
             out[name] = float(text)
         except ValueError:
