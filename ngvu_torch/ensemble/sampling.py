@@ -155,11 +155,13 @@ def unit_design(method: str, n: int, d: int, seed: int, *, scramble: bool = True
 
 
 def sample(spec) -> tuple[np.ndarray, np.ndarray]:
-    """Parameter values: ``[members, n_member_params]`` and ``[members, n_units, n_unit_params]``."""
+    """Parameter values: ``[members, n_member_params]`` and ``[members, n_units, n_unit_params]``; with
+    ``replicates = K`` each design point is given to K consecutive members (member // K is its point)."""
     pm, pu = spec.member_params(), spec.unit_params()
     d = len(pm) + len(pu) * spec.n_units
-    u = unit_design(spec.sampler, spec.members, d, spec.seed, scramble=spec.scramble,
-                    second_order=spec.second_order)
+    points = unit_design(spec.sampler, spec.members // spec.replicates, d, spec.seed, scramble=spec.scramble,
+                         second_order=spec.second_order)
+    u = np.repeat(points, spec.replicates, axis=0)  # replicates: consecutive members, own random streams
     member = np.stack([p.dist.ppf(u[:, j]) for j, p in enumerate(pm)], axis=1) if pm else np.zeros((spec.members, 0))
     uu = u[:, len(pm):].reshape(spec.members, spec.n_units, len(pu))
     unit = np.stack([p.dist.ppf(uu[..., j]) for j, p in enumerate(pu)], axis=2) if pu else \
