@@ -89,8 +89,8 @@ def test_unwritable_out_is_refused_before_any_work(tmp_path, capsys, monkeypatch
     (["micro", "--synthetic", "-1"], "--synthetic -1: the seed must be an integer >= 0"),
     (["micro", "--gamma", "4"], "--gamma: micro.gamma = 4.0"),
     (["micro", "--grid", "100000"], "--grid 100000: allowed 2 ... 256"),
-    (["cell", "--radius-um", "1000"], "--radius-um 1000: allowed 0 < R <= 50 um"),
-    (["cell", "--radius-um", "nan"], "--radius-um nan: allowed"),
+    (["cell", "--radius-um", "1000"], "--radius-um 1000.0: must be > 0 um and <= 50 um"),
+    (["cell", "--radius-um", "nan"], "--radius-um nan: must be > 0 um"),
     (["synapse", "--set", "astrocyte.v_beta=0.3", "--set", "astrocyte.v_beta=0.4"],
      "astrocyte.v_beta is already set (to 0.3)"),
 ])

@@ -73,7 +73,7 @@ def run(args) -> int:
     else:
         r = 4.5 if args.radius_um is None else args.radius_um
         if not 0 < r <= RADIUS_MAX_UM:
-            raise ConfigError(f"--radius-um {r:g}: allowed 0 < R <= {RADIUS_MAX_UM:g} um (capillary to arteriole)")
+            raise ConfigError(f"--radius-um {r!r}: must be > 0 um and <= {RADIUS_MAX_UM:g} um (capillary to arteriole)")
         layout, radii = {"n_units": args.units, "inputs": {"radius_um": r}}, [r]
     ds = simulate_args(PRESET_MODELS[args.preset], args, **layout)
     out = write_dataset(ds, args.out, command_config("cell", args), overwrite=args.overwrite)
