@@ -193,7 +193,7 @@ def test_bad_input_fails_before_work(fn, capsys):
 
 
 @pytest.mark.skipif(not __import__("os").environ.get("NGVU_LONG"), reason="a unit ensemble of 128 members x 12 s "
-                    "(about 5 min of one core, compiled); run with NGVU_LONG=1 "
+                    "(about 2.5 min of one core, compiled); run with NGVU_LONG=1 "
                     "(benchmarks/surrogate_throughput.py prints the same table)")
 def test_unit_surrogate_reaches_the_achievable_r2(tmp_path):
     """The surrogate_unit.toml design at 128 members x 12 s: held-out R2 of the mean radius and of the
