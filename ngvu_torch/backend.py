@@ -23,10 +23,6 @@ def parse_dtype(value, field: str = "dtype") -> torch.dtype:
     return DTYPES[value]
 
 
-def dtype_name(dtype: torch.dtype) -> str:
-    return next(k for k, v in DTYPES.items() if v == dtype)
-
-
 def parse_device(value, field: str = "device") -> str:
     """``cpu``, ``cuda`` or ``cuda:N``; CUDA only where a device is present."""
     try:

@@ -444,10 +444,6 @@ class SynapseState:
     def batch(self) -> int:
         return self.members * self.n_units
 
-    @property
-    def time_s(self) -> float:
-        return int(self.k) * self.stepper.dt * 1e-3
-
 
 def steps_in(duration_s: float, dt_ms: float, what: str = "synapse step") -> int:
     """Whole number of steps of ``dt_ms`` in ``duration_s`` (ConfigError if it is not a multiple)."""

@@ -103,14 +103,10 @@ class _CellDriver(DriverBase):
             raise ConfigError("inputs['radius_um'] and network both give the radii; give one")
         return net.n_segments, inputs | {"radius_um": torch.as_tensor(net.radii_um, dtype=torch.float64)}, net
 
-    def observe(self, state, names) -> dict[str, torch.Tensor]:
-        s = state.vascular if isinstance(state, UnitState) else state
-        shape = (s.members, s.n_units)
+    @staticmethod
+    def _observe_vascular(s: VascularState, names) -> dict[str, torch.Tensor]:
         obs = s.vas.observables(s.y)
-        out = {n: obs[n].reshape(shape) for n in names if n in obs}
-        if isinstance(state, UnitState):
-            out |= self.synapse.observe(state.synapse, [n for n in names if n in syn_mod.VARIABLES])
-        return {n: out[n] for n in names}
+        return {n: obs[n].reshape(s.members, s.n_units) for n in names if n in obs}
 
     def _hold(self, s: VascularState, inputs) -> None:
         """New network inputs for the next interval, ``[members, n_units]``."""
@@ -125,10 +121,6 @@ class _CellDriver(DriverBase):
 class UnitState:
     synapse: syn_mod.SynapseState
     vascular: VascularState
-
-    @property
-    def time_s(self) -> float:
-        return self.vascular.time_s
 
 
 class UnitModel(_CellDriver):
@@ -200,6 +192,11 @@ class UnitModel(_CellDriver):
         state.synapse = s
         return state
 
+    def observe(self, state: UnitState, names) -> dict[str, torch.Tensor]:
+        out = self._observe_vascular(state.vascular, names)
+        out |= self.synapse.observe(state.synapse, [n for n in names if n in syn_mod.VARIABLES])
+        return {n: out[n] for n in names}
+
     def status(self, state: UnitState) -> torch.Tensor:
         return st.per_member(state.vascular.code, state.vascular.n_units)
 
@@ -226,6 +223,9 @@ class VascularModel(_CellDriver):
             state.y, state.code = state.vas.advance(state.y, state.p, u | state.net_inputs, SLOW_DT_S, state.code)
             state.windows += 1
         return state
+
+    def observe(self, state: VascularState, names) -> dict[str, torch.Tensor]:
+        return self._observe_vascular(state, names)
 
     def status(self, state: VascularState) -> torch.Tensor:
         return st.per_member(state.code, state.n_units)

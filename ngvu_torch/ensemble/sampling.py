@@ -76,6 +76,12 @@ class Distribution:
         tiny = np.finfo(np.float64).eps
         return self._frozen().ppf(np.clip(u, tiny, 1.0 - tiny) if self.kind != "uniform" else u)
 
+    def cdf(self, x: np.ndarray) -> np.ndarray:
+        """CDF at ``x`` of a continuous distribution (float64); ``choice`` has no density and is refused."""
+        if self.kind == "choice":
+            raise ConfigError("a choice distribution has no continuous CDF")
+        return self._frozen().cdf(np.asarray(x, dtype=np.float64))
+
     def support(self) -> tuple[float, float]:
         """Closed hull of the values this distribution can produce."""
         if self.kind == "choice":

@@ -53,6 +53,11 @@ def split_of(member_ids: np.ndarray, replicates: int, fractions=FRACTIONS) -> np
     return np.where(u < f[0], "train", np.where(u < f[0] + f[1], "val", "test"))
 
 
+def _distribution(name: str, record: dict):
+    """A stored ``param_distribution`` record (its ``per`` key aside) as a Distribution."""
+    return parse_distribution({k: v for k, v in record.items() if k != "per"}, name)
+
+
 @dataclass(frozen=True)
 class InputSpace:
     """The surrogate's inputs: parameter names, units, distributions (JSON dicts) and ranges."""
@@ -65,7 +70,7 @@ class InputSpace:
 
     @classmethod
     def from_store(cls, ds) -> "InputSpace":
-        if "sample" not in ds or "param" not in ds.coords and "param" not in ds:
+        if "sample" not in ds or "param" not in ds:
             raise ConfigError("STORE: no sampled parameters (variable 'sample'); a surrogate needs an ensemble "
                               "with a [params] table")
         names = tuple(str(n) for n in ds["param"].values)
@@ -74,30 +79,27 @@ class InputSpace:
         if "unit_sample" in ds and ds["unit_sample"].sizes.get("unit_param", 0):
             raise ConfigError("STORE: per-unit sampled parameters are not surrogate inputs; sample per member")
         dists = tuple(json.loads(str(d)) for d in ds["param_distribution"].values)
-        lo, hi = [], []
-        for n, d in zip(names, dists):
-            dist = parse_distribution({k: v for k, v in d.items() if k != "per"}, n)
-            a, b = dist.support()
-            lo.append(a)
-            hi.append(b)
-        return cls(names, tuple(str(u) for u in ds["param_units"].values), dists, tuple(lo), tuple(hi))
+        support = [_distribution(n, d).support() for n, d in zip(names, dists)]
+        return cls(names, tuple(str(u) for u in ds["param_units"].values), dists,
+                   tuple(s[0] for s in support), tuple(s[1] for s in support))
 
-    def _dist(self, j: int):
-        return parse_distribution({k: v for k, v in self.distributions[j].items() if k != "per"}, self.names[j])
+    def distribution(self, j: int):
+        """The :class:`~ngvu_torch.ensemble.sampling.Distribution` of input ``j``."""
+        return _distribution(self.names[j], self.distributions[j])
 
     def encode(self, theta: np.ndarray) -> np.ndarray:
         """``[n, d]`` parameter values -> ``2 F(theta) - 1`` in [-1, 1]."""
         theta = np.asarray(theta, dtype=np.float64)
         cols = []
         for j in range(len(self.names)):
-            dist = self._dist(j)
+            dist = self.distribution(j)
             if dist.kind == "choice":
                 values = np.asarray(dist.arg("values"), dtype=np.float64)
                 order = np.argsort(values)
                 rank = np.searchsorted(values[order], theta[:, j])
                 cols.append(rank / max(1, len(values) - 1))
             else:
-                cols.append(dist._frozen().cdf(theta[:, j]))
+                cols.append(dist.cdf(theta[:, j]))
         return 2.0 * np.stack(cols, axis=1) - 1.0
 
     def check(self, theta: np.ndarray, where: str) -> None:

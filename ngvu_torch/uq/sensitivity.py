@@ -49,15 +49,12 @@ def surrogate_sobol(surrogate, samples: int, *, second_order: bool = False, num_
     from SALib.analyze import sobol
     from SALib.sample import sobol as salib_sobol
 
-    from ..ensemble.sampling import parse_distribution
-
     if not (isinstance(samples, int) and samples >= 2 and samples & (samples - 1) == 0):
         raise ConfigError(f"--samples {samples!r}: must be a power of two >= 2 (Saltelli base points)")
     names = list(surrogate.inputs.names)
     problem = {"num_vars": len(names), "names": names, "bounds": [[0.0, 1.0]] * len(names)}
     u = salib_sobol.sample(problem, samples, calc_second_order=second_order, scramble=True, seed=seed)
-    theta = np.stack([parse_distribution({k: v for k, v in d.items() if k != "per"}, n).ppf(u[:, j])
-                      for j, (n, d) in enumerate(zip(names, surrogate.inputs.distributions))], axis=1)
+    theta = np.stack([surrogate.inputs.distribution(j).ppf(u[:, j]) for j in range(len(names))], axis=1)
     mean, _ = surrogate.predict(theta)
     out = {}
     for j, label in enumerate(surrogate.labels):

@@ -98,14 +98,14 @@ def _fit_one(net, train, val, cfg: TrainConfig, gen, bar=None) -> tuple[float, i
     best, best_epoch, best_state = math.inf, -1, None
     for epoch in range(cfg.max_epochs):
         net.train()
-        total, count = 0.0, 0
+        total, count = 0.0, 0  # the loss sum stays on the device: no host sync per batch
         for xb, yb in train():
             mu, var = net(xb)
             loss = nn.functional.mse_loss(mu, yb) if epoch < cfg.warmup else nll(mu, yb, var)
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total, count = total + float(loss.detach()) * len(xb), count + len(xb)
+            total, count = total + loss.detach() * len(xb), count + len(xb)
         net.eval()
         with torch.no_grad():
             mu, var = net(val[0])
@@ -115,7 +115,7 @@ def _fit_one(net, train, val, cfg: TrainConfig, gen, bar=None) -> tuple[float, i
             best_state = {k: t.detach().clone() for k, t in net.state_dict().items()}
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(train=f"{total / max(count, 1):.3f}", val=f"{v:.3f}", best=f"{best:.3f}")
+            bar.set_postfix(train=f"{float(total) / max(count, 1):.3f}", val=f"{v:.3f}", best=f"{best:.3f}")
         if epoch >= cfg.warmup and epoch - best_epoch >= cfg.patience:
             break
     if best_state is not None:
@@ -152,14 +152,15 @@ class Surrogate:
         t0 = time.perf_counter()
         dev = torch.device(cfg.device)
         gen = torch.Generator().manual_seed(cfg.seed)
-        loader = torch.utils.data.DataLoader(tr, batch_size=cfg.batch_size, sampler=ChunkShuffleSampler(tr, gen))
         xv, yv = (torch.stack(t).to(dev) for t in zip(*(va[i] for i in range(len(va)))))
         if len(tr) <= IN_MEMORY_MEMBERS:  # batches from tensors (the same law as the chunk sampler, faster)
             xt, yt = (torch.stack(t).to(dev) for t in zip(*(tr[i] for i in range(len(tr)))))
 
             def train_batches():
                 return _batches(xt, yt, cfg.batch_size, gen)
-        else:
+        else:  # one store chunk in memory at a time
+            loader = torch.utils.data.DataLoader(tr, batch_size=cfg.batch_size, sampler=ChunkShuffleSampler(tr, gen))
+
             def train_batches():
                 return ((xb.to(dev), yb.to(dev)) for xb, yb in loader)
         nets, fits = [], []
