@@ -190,6 +190,10 @@ def test_bad_input_fails_before_work(fn, capsys):
     assert main(["surrogate", "train", store, "--targets", "y_final", "--out", str(fn / "x.pt"), "--hidden", "a"]) == 2
     assert "--hidden 'a'" in capsys.readouterr().err
     assert not (fn / "x.pt").exists()
+    (fn / "notes.pt").write_text("not a checkpoint")  # --overwrite never replaces what ngvu-torch did not write
+    assert main(["surrogate", "train", store, "--targets", "y_final", "--out", str(fn / "notes.pt"), "--overwrite"]) == 2
+    assert "not a surrogate checkpoint written by ngvu-torch" in capsys.readouterr().err
+    assert (fn / "notes.pt").read_text() == "not a checkpoint"
 
 
 @pytest.mark.skipif(not __import__("os").environ.get("NGVU_LONG"), reason="a unit ensemble of 128 members x 12 s "

@@ -28,6 +28,17 @@ def _model_path(path: str, must_exist: bool, overwrite: bool = False) -> Path:
     if not must_exist:
         if p.exists() and not overwrite:
             raise ConfigError(f"--out {path} exists; use --overwrite")
+        if p.exists():  # --overwrite replaces only a surrogate checkpoint that ngvu-torch wrote
+            from ..checkpoint import load_checkpoint
+            from ..uq.surrogate import FORMAT
+
+            try:
+                ours = p.is_file() and load_checkpoint(p)[1].get("format") == FORMAT
+            except ConfigError:
+                ours = False
+            if not ours:
+                raise ConfigError(f"--out {path} exists and is not a surrogate checkpoint written by ngvu-torch; "
+                                  "it is never replaced, choose another path")
         if not p.resolve().parent.is_dir():
             raise ConfigError(f"--out {path}: directory {p.resolve().parent} does not exist")
     return p
