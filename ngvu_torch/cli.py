@@ -13,7 +13,8 @@ import sys
 
 from .errors import ConfigError
 
-COMMANDS = ("synapse", "cell", "arterial", "micro", "ensemble", "summarize", "surrogate", "sobol", "check")
+COMMANDS = ("run", "figures", "synapse", "cell", "arterial", "micro", "ensemble", "summarize", "surrogate", "sobol", "check",
+            "data")
 
 
 class _Parser(argparse.ArgumentParser):
