@@ -67,6 +67,8 @@ class RunResult:
     time_s: torch.Tensor
     variables: dict[str, torch.Tensor]
     status: torch.Tensor
+    extra: dict = field(default_factory=dict)  # driver.extras(state): name -> (dims, data, units, long_name)
+    extra_coords: dict = field(default_factory=dict)  # coords of the extras' own dims
 
 
 class Driver(Protocol):
@@ -106,6 +108,7 @@ class DriverBase:
 
     dims: dict[str, tuple[str, ...]] = {}
     inputs: dict[str, Observable] = {}
+    input_dims: dict[str, tuple[()]] = {}  # inputs given per member (dims ()) instead of per axis entry
     grain_name = "the step"
 
     def variable_dims(self, name: str) -> tuple[str, ...]:
@@ -171,18 +174,25 @@ class DriverBase:
             options=self.parse_options(dict(options or {})), network=network)
 
     def check_inputs(self, inputs: dict, members: int, n: int) -> dict[str, torch.Tensor]:
-        """Inputs as float64 ``[members, n]`` tensors (a scalar or ``[n]`` broadcasts); names from :attr:`inputs`."""
+        """Inputs as float64 ``[members, n]`` tensors (a scalar or ``[n]`` broadcasts), or ``[members]`` for the
+        per-member inputs of :attr:`input_dims`; names from :attr:`inputs`."""
         out = {}
         for name, v in (inputs or {}).items():
             if name not in self.inputs:
                 raise ConfigError(f"inputs: unknown input {name!r} of model {self.name}; allowed: "
                                   f"{', '.join(self.inputs) or 'none'}")
             t = torch.as_tensor(v, dtype=torch.float64)
-            if t.dim() == 0 or (t.dim() == 1 and t.numel() == n):
-                t = t.expand(members, n)
-            if tuple(t.shape) != (members, n):
-                raise ConfigError(f"inputs[{name!r}]: shape {tuple(t.shape)}; allowed: a scalar, ({n},) or "
-                                  f"({members}, {n}) for {members} members x {n} {self.axis}s")
+            if self.input_dims.get(name) == ():
+                t = t.expand(members) if t.dim() == 0 else t
+                if tuple(t.shape) != (members,):
+                    raise ConfigError(f"inputs[{name!r}]: shape {tuple(t.shape)}; allowed: a scalar or ({members},), "
+                                      "one value per member")
+            else:
+                if t.dim() == 0 or (t.dim() == 1 and t.numel() == n):
+                    t = t.expand(members, n)
+                if tuple(t.shape) != (members, n):
+                    raise ConfigError(f"inputs[{name!r}]: shape {tuple(t.shape)}; allowed: a scalar, ({n},) or "
+                                      f"({members}, {n}) for {members} members x {n} {self.axis}s")
             if not bool(torch.isfinite(t).all()):
                 raise ConfigError(f"inputs[{name!r}]: non-finite value; allowed: finite {self.inputs[name].units}")
             out[name] = t

@@ -63,6 +63,8 @@ def run_dataset(driver, params, request, result, extra_attrs: dict | None = None
               "time": ("time", _numpy(result.time_s), {"units": "s", "long_name": "time"})}
     coords[driver.axis] = (driver.axis, np.arange(request.n_units), {"long_name": f"{driver.axis} index"})
     coords |= driver.coords(request) if hasattr(driver, "coords") else {}
+    variables |= result.extra
+    coords |= result.extra_coords
     config = {"model": driver.name, "preset": params.preset, "members": request.members,
               "n_units": request.n_units, "duration_s": request.duration_s, "record_dt_ms": request.record_dt_ms,
               "dt_ms": request.dt_ms, "seed": request.seed, "device": request.device,

@@ -74,7 +74,9 @@ def run(driver, params, request: RunRequest) -> RunResult:
                 rec[name][..., r] = v
             bar.update(1)
     t = torch.arange(1, n_rec + 1, dtype=torch.float64) * dt_rec_s
-    return RunResult(time_s=t, variables={n: rec[n] for n in request.record}, status=driver.status(state))
+    extra, extra_coords = driver.extras(state) if hasattr(driver, "extras") else ({}, {})
+    return RunResult(time_s=t, variables={n: rec[n] for n in request.record}, status=driver.status(state),
+                     extra=extra, extra_coords=extra_coords)
 
 
 def resolve_compile(value, driver, params, request: RunRequest) -> bool:

@@ -171,26 +171,37 @@ class UnitModel(_CellDriver):
     def advance(self, state: UnitState, duration_s: float, inputs=None) -> UnitState:
         """``duration_s`` (whole exchange windows) with the network ``inputs`` held; release events of the
         interval in ``state.synapse.sums``."""
-        s, v = state.synapse, state.vascular
-        self._hold(v, inputs)
-        batch, n_fast = s.batch, syn_mod.steps_in(SLOW_DT_S, s.stepper.dt)
-        events = {n: torch.zeros(batch, dtype=s.y.dtype, device=s.y.device) for n in syn_mod.EVENT_VARIABLES}
+        self._hold(state.vascular, inputs)
+        batch = state.synapse.batch
+        events = {n: torch.zeros(batch, dtype=state.synapse.y.dtype, device=state.synapse.y.device)
+                  for n in syn_mod.EVENT_VARIABLES}
         for _ in range(_windows(duration_s)):
-            s = self.synapse.advance(s, SLOW_DT_S)
+            u = self.synapse_window(state)
             for n in events:
-                events[n] += s.sums[n][:batch]
-            v.code = st.merge(v.code, s.code[:batch])
-            if s.syn.options.authors_code:  # authors: values at the window end
-                idx = syn_mod.SCHEMA.idx
-                ca, glu = s.y[idx["astro_ca"], :batch], s.y[idx["glu_cleft"], :batch]
-            else:  # paper: means over the window
-                ca, glu = s.sums["ca_astro_sum"][:batch] / n_fast, s.sums["glu_cleft_sum"][:batch] / n_fast
-            u = {"ca_astro": ca * 1e-3, "glu_cleft": glu}
-            v.y, v.code = v.vas.advance(v.y, v.p, u | v.net_inputs, SLOW_DT_S, v.code)
-            v.windows += 1
-        s.sums = events
-        state.synapse = s
+                events[n] += state.synapse.sums[n][:batch]
+            self.vascular_window(state.vascular, u)
+        state.synapse.sums = events
         return state
+
+    def synapse_window(self, state: UnitState) -> dict[str, torch.Tensor]:
+        """Advance the synapse by one exchange window; its outputs to the vascular block ``[batch]``:
+        astrocytic Ca (uM) and cleft Glu (mM), window means (paper) or end values (seed)."""
+        s = self.synapse.advance(state.synapse, SLOW_DT_S)
+        state.synapse, batch = s, s.batch
+        state.vascular.code = st.merge(state.vascular.code, s.code[:batch])
+        if s.syn.options.authors_code:  # authors: values at the window end
+            idx = syn_mod.SCHEMA.idx
+            ca, glu = s.y[idx["astro_ca"], :batch], s.y[idx["glu_cleft"], :batch]
+        else:  # paper: means over the window
+            n_fast = syn_mod.steps_in(SLOW_DT_S, s.stepper.dt)
+            ca, glu = s.sums["ca_astro_sum"][:batch] / n_fast, s.sums["glu_cleft_sum"][:batch] / n_fast
+        return {"ca_astro": ca * 1e-3, "glu_cleft": glu}
+
+    @staticmethod
+    def vascular_window(v: VascularState, u: dict[str, torch.Tensor]) -> None:
+        """One exchange window of the vascular block with the synapse outputs ``u`` and the held network inputs."""
+        v.y, v.code = v.vas.advance(v.y, v.p, u | v.net_inputs, SLOW_DT_S, v.code)
+        v.windows += 1
 
     def observe(self, state: UnitState, names) -> dict[str, torch.Tensor]:
         out = self._observe_vascular(state.vascular, names)

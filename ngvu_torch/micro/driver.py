@@ -29,7 +29,7 @@ import torch
 from ..errors import ConfigError
 from ..integrate import status as st
 from ..models import DriverBase, Observable
-from ..units import M_TO_UM, PA_TO_MMHG, UM_TO_M, m3s_to_cm3s
+from ..units import CM3_TO_M3, M_TO_UM, PA_TO_MMHG, UM_TO_M, m3s_to_cm3s
 from .flow import CoupledFlow, FlowParams, FlowSolution
 from .grid import Grid3D
 from .network import Network, read_network
@@ -46,7 +46,9 @@ VARIABLES = {
     "po2_tissue_mean": Observable("mmHg", "tissue pO2, mean over the grid cells"),
 }
 DIMS = {"po2_tissue_mean": ()}
-INPUTS = {"radius_um": Observable("um", "segment radius (default: the network's)")}
+INPUTS = {"radius_um": Observable("um", "segment radius (default: the network's)"),
+          "q0": Observable("cm^3/s", "root flow of the Murray tree per member (default: micro.q0)")}
+INPUT_DIMS = {"q0": ()}
 OPTIONS = {"grid": 32, "oxygen_dt_s": 0.1, "hill": False}
 MIN_RADIUS_UM = 0.55  # Pries law: diameters > 1.1 um
 
@@ -59,6 +61,7 @@ class CapillaryState:
     flow: CoupledFlow
     oxygen: OxygenTransport
     radii: torch.Tensor
+    q0: torch.Tensor | None  # [B] m^3/s, the Murray root flow (None: micro.q0)
     sol: FlowSolution
     c: torch.Tensor
     code: torch.Tensor  # int8 [B]
@@ -82,6 +85,7 @@ class CapillaryDriver(DriverBase):
     variables = VARIABLES
     dims = DIMS
     inputs = INPUTS
+    input_dims = INPUT_DIMS
     record_dt_ms = 1000.0
     grain_name = "the oxygen step"
 
@@ -138,12 +142,13 @@ class CapillaryDriver(DriverBase):
         flow = CoupledFlow(net, Grid3D.around(net.nodes, o["grid"]), FlowParams.from_params(params),
                            dtype=request.dtype, device=request.device)
         radii = flow.check_radii(radii)
-        sol = flow.solve(radii)
+        q0 = self._q0(request.inputs.get("q0"), flow)
+        sol = flow.solve(radii, q0=q0)
         oxygen = OxygenTransport(flow, OxygenParams.from_params(params, hill=o["hill"]))
         start = oxygen.steady(sol, radii)
         c = torch.cat([start.po2_vessel, start.po2_tissue], dim=1)
         code = torch.zeros(request.members, dtype=torch.int8, device=radii.device)
-        state = CapillaryState(flow, oxygen, radii, sol, c, code, o["oxygen_dt_s"])
+        state = CapillaryState(flow, oxygen, radii, q0, sol, c, code, o["oxygen_dt_s"])
         self._flag_nonfinite(state)
         return state
 
@@ -155,9 +160,16 @@ class CapillaryDriver(DriverBase):
             raise ConfigError(f"duration_s = {duration_s!r}: allowed: a positive multiple of the oxygen step "
                               f"{state.dt_s:g} s")
         if inputs:
-            radii = self._radii(state, inputs)
-            if not torch.equal(radii, state.radii):
-                state.radii, state.sol = radii, state.flow.solve(radii)
+            unknown = sorted(set(inputs) - set(INPUTS))
+            if unknown:
+                raise ConfigError(f"inputs: unknown input(s) {', '.join(unknown)} of model capillary; allowed: "
+                                  f"{', '.join(INPUTS)}")
+            radii = self._radii(state, inputs) if "radius_um" in inputs else state.radii
+            q0 = self._q0(inputs["q0"], state.flow, len(radii)) if "q0" in inputs else state.q0
+            same_q0 = (q0 is None and state.q0 is None) or (
+                q0 is not None and state.q0 is not None and torch.equal(q0, state.q0))
+            if not (torch.equal(radii, state.radii) and same_q0):
+                state.radii, state.q0, state.sol = radii, q0, state.flow.solve(radii, q0=q0)
         n1 = state.flow.n1
         start = OxygenState(state.c[:, :n1], state.c[:, n1:], 0, 0)
         _, c = state.oxygen.transient(state.sol, state.radii, duration_s, state.dt_s, record_every=k, start=start)
@@ -165,12 +177,22 @@ class CapillaryDriver(DriverBase):
         self._flag_nonfinite(state)
         return state
 
+    @staticmethod
+    def _q0(q0_cm3s, flow: CoupledFlow, members: int | None = None) -> torch.Tensor | None:
+        """The Murray root flow ``[members]`` (m^3/s) from input ``q0`` (cm^3/s: a scalar or ``[members]``)."""
+        if q0_cm3s is None:
+            return None
+        q = torch.as_tensor(q0_cm3s, dtype=flow.dtype, device=flow.device).reshape(-1) * CM3_TO_M3
+        if members is not None and q.numel() == 1:
+            q = q.expand(members)
+        if (members is not None and q.numel() != members) or not bool((torch.isfinite(q) & (q >= 0)).all()):
+            raise ConfigError(f"inputs['q0']: {q0_cm3s!r}; allowed: finite values >= 0 cm^3/s, a scalar or one per "
+                              "member")
+        return q
+
     def _radii(self, state: CapillaryState, inputs) -> torch.Tensor:
         """Radii (m) of the next interval from ``inputs['radius_um']`` (a scalar, ``[n_seg]`` or
         ``[members, n_seg]``); invalid members keep theirs and get OUT_OF_RANGE."""
-        unknown = sorted(set(inputs) - set(INPUTS))
-        if unknown:
-            raise ConfigError(f"inputs: unknown input(s) {', '.join(unknown)} of model capillary; allowed: radius_um")
         b, n = state.radii.shape
         r_um = torch.as_tensor(inputs["radius_um"]).to(dtype=state.radii.dtype, device=state.radii.device)
         if r_um.dim() == 0 or tuple(r_um.shape) == (n,):

@@ -143,10 +143,13 @@ class CoupledFlow:
         values = self._shared.expand(radii.shape[0], -1).clone().index_add_(1, self._net_inverse, net_vals)
         return BatchedMatrix(self.pattern, values)
 
-    def boundary_flux(self, radii: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(b0 [B, n1] without leakage, outflow shares [B, n_out], inflows [B, C]) in m^3/s."""
+    def boundary_flux(self, radii: torch.Tensor, q0: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(b0 [B, n1] without leakage, outflow shares [B, n_out], inflows [B, C]) in m^3/s; ``q0`` [B]
+        (m^3/s) replaces the Murray root flow of the parameters per member (the arterial inflow)."""
         bc = self.bc
-        q_in = self.tree.inflow(radii[:, bc.inlet_segment])  # [B, C]
+        r_in = radii[:, bc.inlet_segment]
+        q_in = self.tree.inflow(r_in) if q0 is None else q0[:, None] * (r_in / self.tree.r0) ** self.tree.gamma  # [B, C]
         area = radii[:, bc.outlet_segment] ** 2
         comp = torch.as_tensor(bc.outlet_component, device=self.device)
         total = area.new_zeros(radii.shape[0], bc.n_components).index_add_(1, comp, area)
@@ -156,9 +159,9 @@ class CoupledFlow:
         b[:, bc.outlets] = -q_in[:, comp] * share
         return b, share, q_in
 
-    def _rhs(self, radii):
+    def _rhs(self, radii, q0=None):
         """Columns [f0, d_1 .. d_(C-1)] of shape [B, n, C] and the inflows."""
-        b0, share, q_in = self.boundary_flux(radii)
+        b0, share, q_in = self.boundary_flux(radii, q0)
         bsz, n_c = radii.shape[0], self.bc.n_components
         rhs = radii.new_zeros(bsz, self.n, n_c)
         rhs[:, : self.n1, 0] = b0
@@ -172,18 +175,24 @@ class CoupledFlow:
         return rhs, q_in
 
     # -- solves ------------------------------------------------------------------------------
-    def solve(self, radii, method: str = "krylov", rtol: float = 1e-10, maxiter: int = 3000) -> FlowSolution:
-        """Pressures and derived quantities for radii ``[B, n_seg]`` (m)."""
+    def solve(self, radii, method: str = "krylov", rtol: float = 1e-10, maxiter: int = 3000,
+              q0: torch.Tensor | None = None) -> FlowSolution:
+        """Pressures and derived quantities for radii ``[B, n_seg]`` (m); ``q0`` [B] (m^3/s): the Murray root
+        flow per member (default the parameters' ``micro.q0``). At fixed radii the solution is affine in q0."""
         radii = self.check_radii(radii)
+        if q0 is not None:
+            q0 = torch.as_tensor(q0, dtype=self.dtype, device=self.device).reshape(-1).expand(radii.shape[0])
+            if not bool((torch.isfinite(q0) & (q0 >= 0)).all()):
+                raise ConfigError(f"q0: {q0.tolist()!r} m^3/s; allowed: finite values >= 0")
         a = self.matrix(radii)
-        rhs, q_in = self._rhs(radii)
+        rhs, q_in = self._rhs(radii, q0)
         if method == "krylov":
             x, it, res = self._solve_krylov(a, rhs, rtol, maxiter)
         elif method == "direct":
             x, it, res = self._solve_direct(a, rhs), 0, 0.0
         else:
             raise ConfigError(f"flow solver method {method!r}; allowed: krylov, direct")
-        return self._derive(radii, x, q_in, it, res)
+        return self._derive(radii, x, q_in, it, res, q0)
 
     def _level_conditions(self, x: torch.Tensor) -> torch.Tensor:
         """Coefficients [B, C] = (lambda_1..lambda_(C-1), t) that give each component's weighted
@@ -228,7 +237,7 @@ class CoupledFlow:
             out.append(direct_solve(big, b)[:n])
         return self._t(np.stack(out))
 
-    def _derive(self, radii, x, q_in, iterations, residual) -> FlowSolution:
+    def _derive(self, radii, x, q_in, iterations, residual, q0=None) -> FlowSolution:
         n1, e = self.n1, self.net.edges
         p1, p3 = x[:, :n1], x[:, n1:]
         g = self.conductance(radii)
@@ -242,7 +251,7 @@ class CoupledFlow:
         transmural = 0.5 * (p1[:, e[:, 0]] + p1[:, e[:, 1]]) - tissue_avg
         leak = self.p.l_p * (self._t(self.coupling.node_area) * (p1 - self.p.sigma_dpi)
                              - self._sparse_apply(self.coupling.node, p3))
-        b0, share, _ = self.boundary_flux(radii)
+        b0, share, _ = self.boundary_flux(radii, q0)
         bflux = self._boundary_with_leakage(b0, share, leak)
         return FlowSolution(p1, p3, q, q / area, wss, transmural, leak, bflux, q_in, iterations, residual)
 
