@@ -54,3 +54,35 @@ def test_bad_input_is_rejected_before_writing(tmp_path, capsys, argv, words):
     assert main(["micro", "--out", str(out), "--grid", "8"] + argv) == 2
     assert words in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_micro_network_flows_secomb_preset_summary_and_plots(tmp_path, shared_dir, capsys):
+    """--flows network --oxygen-preset secomb: O2 budget per member in the store and the summary line,
+    the grid on the file's box, histogram and network PNGs."""
+    out = tmp_path / "s.zarr"
+    net = shared_dir / "data" / "brain99" / "secomb_GreensV4_Brain_network.dat"
+    assert main(["micro", "--network", str(net), "--flows", "network", "--oxygen-preset", "secomb", "--grid", "6",
+                 "--out", str(out), "--plot", "--no-progress"]) == 0
+    line = capsys.readouterr().out
+    assert "oxygen secomb, flows network" in line and "extraction" in line and "outflow nodes" in line
+    ds = xr.open_zarr(out, consolidated=False)
+    for name in ("o2_consumption", "o2_delivery", "o2_outflow"):
+        assert ds[name].attrs["units"] == "cm^3/s" and ds[name].dims == ("member",)
+    d, c, o = (float(ds[n][0]) for n in ("o2_delivery", "o2_consumption", "o2_outflow"))
+    assert d == pytest.approx(c + o, rel=1e-10)
+    assert float(ds["x"][0]) == pytest.approx(150 / 12) and "pressure_vessel" not in ds
+    assert float(ds["inflow"].sum()) * 6e7 == pytest.approx(13.0, rel=1e-12)  # nl/min
+    assert float(ds["po2_tissue_p50"][0]) > 0 and float(ds["po2_vessel"].max()) <= 50.0 + 1e-9
+    for png in ("s_po2.png", "s_po2_histogram.png", "s_po2_network.png"):
+        assert (tmp_path / png).stat().st_size > 0
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--hill", "--oxygen-preset", "paper"], "hill is the haemoglobin switch of the seed preset"),
+    (["--flows", "network"], "--flows network: needs --network PATH"),
+])
+def test_oxygen_options_are_checked_before_writing(tmp_path, capsys, argv, words):
+    out = tmp_path / "bad.zarr"
+    assert main(["micro", "--out", str(out), "--grid", "8"] + argv) == 2
+    assert words in capsys.readouterr().err
+    assert not out.exists()

@@ -91,11 +91,15 @@ def test_surface_weights_are_the_lateral_surfaces_on_exact_circles():
 
 
 def test_hill_content_and_derivative():
-    ox = OxygenParams(1e-9, 1e-9, 1e-5, 1.0, 1.0, 1e4, hill=True, p50=38 * MMHG_TO_PA, hill_n=3.0, beta=1e5)
+    """The seed preset's --hill content C = P + beta S(P) (pO2 units): half saturation at P50, dC/dP."""
+    from ngvu_torch.params.loader import load_params
+
+    ox = OxygenParams.from_params(load_params(["micro"]), "seed", hill=True)
+    beta = ox.hb_capacity * ox.hb_haematocrit
     p = torch.linspace(10.0, 1.2e4, 50, dtype=torch.float64)
-    c, dc = ox.content(p)
-    s50 = ox.content(torch.tensor([ox.p50], dtype=torch.float64))[0] - ox.p50
-    assert float(s50) == pytest.approx(0.5 * ox.beta, rel=1e-12)  # half saturation at P50
+    c, dc = ox.content(p, beta)
+    s50 = ox.content(torch.tensor([ox.p50], dtype=torch.float64), beta)[0] - ox.p50
+    assert float(s50) == pytest.approx(0.5 * beta, rel=1e-12)  # half saturation at P50
     h = 1e-3
-    fd = (ox.content(p + h)[0] - ox.content(p - h)[0]) / (2 * h)
+    fd = (ox.content(p + h, beta)[0] - ox.content(p - h, beta)[0]) / (2 * h)
     assert torch.allclose(dc, fd, rtol=1e-6)

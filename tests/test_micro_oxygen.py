@@ -26,7 +26,7 @@ def steady(setup):
     flow, ps, radii, sol = setup
     out = {}
     for hill in (False, True):
-        ox = OxygenTransport(flow, OxygenParams.from_params(ps, hill=hill))
+        ox = OxygenTransport(flow, OxygenParams.from_params(ps, "seed", hill=hill))
         out[hill] = ox, ox.steady(sol, radii)
     return out
 

@@ -13,7 +13,13 @@ the stationary flow again where they changed, and advances the oxygen by implici
 (equations in :mod:`.transport`). Observables per segment e = (i, j) of the current flow and oxygen:
 Q_e (cm^3/s), u_e = Q_e / (pi R_e^2) (mm/s), tau_e = 4 mu |Q_e| / (pi R_e^3) (Pa), the transmural
 pressure (mmHg), R_e (um) and pO2_e = (P_i + P_j) / 2 (mmHg); per member the mean tissue pO2 over the
-grid cells (mmHg). A member whose flow or oxygen turns non-finite gets NONFINITE; a member whose
+grid cells (mmHg) and the O2 budget (cm^3 O2/s, :meth:`~.transport.OxygenTransport.budget`): delivery
+sum_in b_i C(P_in), consumption sum_c V M(P3_c) and outflow sum_out |b_i| C(P_i) of the current state.
+
+Option ``oxygen_preset`` (``paper`` default, ``seed``, ``secomb``; :mod:`.transport`) chooses the O2
+physics; ``hill`` stays the haemoglobin switch of the ``seed`` preset (``hill=True`` alone means
+``seed`` with binding, as before the presets existed). The resolved preset is stored with the run's
+options. A member whose flow or oxygen turns non-finite gets NONFINITE; a member whose
 ``radius_um`` input of an interval is non-finite or outside the Pries law (R <= 0.55 um) gets
 OUT_OF_RANGE and keeps its last valid radii.
 """
@@ -34,7 +40,7 @@ from .flow import CoupledFlow, FlowParams, FlowSolution
 from .grid import Grid3D
 from .network import Network, read_network
 from .synthetic import synthetic_network
-from .transport import OxygenParams, OxygenState, OxygenTransport
+from .transport import PRESET_SUBMODELS, OxygenParams, OxygenState, OxygenTransport, resolve_preset
 
 VARIABLES = {
     "flow": Observable("cm^3/s", "segment flow (from node0 to node1)"),
@@ -44,12 +50,15 @@ VARIABLES = {
     "radius": Observable("um", "segment radius"),
     "po2_segment": Observable("mmHg", "vessel pO2, mean of the segment's two nodes"),
     "po2_tissue_mean": Observable("mmHg", "tissue pO2, mean over the grid cells"),
+    "o2_delivery": Observable("cm^3/s", "O2 delivered by the inflow (cm^3 O2/s)"),
+    "o2_consumption": Observable("cm^3/s", "O2 consumed by the tissue (cm^3 O2/s)"),
+    "o2_outflow": Observable("cm^3/s", "O2 leaving through the outflow vessels (cm^3 O2/s)"),
 }
-DIMS = {"po2_tissue_mean": ()}
+DIMS = {"po2_tissue_mean": (), "o2_delivery": (), "o2_consumption": (), "o2_outflow": ()}
 INPUTS = {"radius_um": Observable("um", "segment radius (default: the network's)"),
           "q0": Observable("cm^3/s", "root flow of the Murray tree per member (default: micro.q0)")}
 INPUT_DIMS = {"q0": ()}
-OPTIONS = {"grid": 32, "oxygen_dt_s": 0.1, "hill": False}
+OPTIONS = {"grid": 32, "oxygen_dt_s": 0.1, "hill": False, "oxygen_preset": None}
 MIN_RADIUS_UM = 0.55  # Pries law: diameters > 1.1 um
 
 
@@ -75,12 +84,14 @@ class CapillaryDriver(DriverBase):
 
     Input ``radius_um`` (``[members, n_seg]``, default the network radii). Options: ``grid`` (tissue
     cells per side, integer >= 2, default 32), ``oxygen_dt_s`` (implicit-Euler oxygen step, s, > 0,
-    default 0.1; the grain of every advance and record interval), ``hill`` (haemoglobin binding,
-    default False). The ``micro`` parameters are shared by the batch (no per-member values)."""
+    default 0.1; the grain of every advance and record interval), ``oxygen_preset`` (``paper``,
+    ``seed`` or ``secomb``; default ``paper``, or ``seed`` when ``hill`` is given), ``hill``
+    (haemoglobin binding of the seed preset, default False). The ``micro`` and oxygen parameters are
+    shared by the batch (no per-member values)."""
 
     name = "capillary"
     axis = "segment"
-    submodels = ("micro",)
+    submodels = ("micro",) + PRESET_SUBMODELS
     presets = ("paper",)
     variables = VARIABLES
     dims = DIMS
@@ -99,7 +110,18 @@ class CapillaryDriver(DriverBase):
             raise ConfigError(f"options: oxygen_dt_s = {dt!r}; allowed: a finite number > 0 s")
         if not isinstance(hill, bool):
             raise ConfigError(f"options: hill = {hill!r}; allowed: true, false")
-        return {"grid": int(grid), "oxygen_dt_s": float(dt), "hill": hill}
+        preset = o["oxygen_preset"]
+        if not (preset is None or isinstance(preset, str)):
+            raise ConfigError(f"options: oxygen_preset = {preset!r}; allowed: paper, seed, secomb")
+        try:
+            preset = resolve_preset(preset, hill)
+        except ConfigError as e:
+            raise ConfigError(f"options: {e}") from None
+        return {"grid": int(grid), "oxygen_dt_s": float(dt), "hill": hill, "oxygen_preset": preset}
+
+    def resolved_options(self, params, request) -> dict:
+        """The run's options with the oxygen preset resolved (stored with the outputs)."""
+        return self.parse_options(request.options)
 
     def layout(self, n_units, network, inputs):
         """One entry per segment of ``network`` (default ``synthetic_network(0)``)."""
@@ -144,7 +166,7 @@ class CapillaryDriver(DriverBase):
         radii = flow.check_radii(radii)
         q0 = self._q0(request.inputs.get("q0"), flow)
         sol = flow.solve(radii, q0=q0)
-        oxygen = OxygenTransport(flow, OxygenParams.from_params(params, hill=o["hill"]))
+        oxygen = OxygenTransport(flow, OxygenParams.from_params(params, o["oxygen_preset"], hill=o["hill"]))
         start = oxygen.steady(sol, radii)
         c = torch.cat([start.po2_vessel, start.po2_tissue], dim=1)
         code = torch.zeros(request.members, dtype=torch.int8, device=radii.device)
@@ -160,22 +182,27 @@ class CapillaryDriver(DriverBase):
             raise ConfigError(f"duration_s = {duration_s!r}: allowed: a positive multiple of the oxygen step "
                               f"{state.dt_s:g} s")
         if inputs:
-            unknown = sorted(set(inputs) - set(INPUTS))
-            if unknown:
-                raise ConfigError(f"inputs: unknown input(s) {', '.join(unknown)} of model capillary; allowed: "
-                                  f"{', '.join(INPUTS)}")
-            radii = self._radii(state, inputs) if "radius_um" in inputs else state.radii
-            q0 = self._q0(inputs["q0"], state.flow, len(radii)) if "q0" in inputs else state.q0
-            same_q0 = (q0 is None and state.q0 is None) or (
-                q0 is not None and state.q0 is not None and torch.equal(q0, state.q0))
-            if not (torch.equal(radii, state.radii) and same_q0):
-                state.radii, state.q0, state.sol = radii, q0, state.flow.solve(radii, q0=q0)
+            self.set_inputs(state, inputs)
         n1 = state.flow.n1
         start = OxygenState(state.c[:, :n1], state.c[:, n1:], 0, 0)
         _, c = state.oxygen.transient(state.sol, state.radii, duration_s, state.dt_s, record_every=k, start=start)
         state.c, state.steps = c[-1], state.steps + k
         self._flag_nonfinite(state)
         return state
+
+    def set_inputs(self, state: CapillaryState, inputs) -> None:
+        """New radii (``radius_um``) and/or root flow (``q0``) from now on: the flow is solved again where they
+        changed (the oxygen is not advanced)."""
+        unknown = sorted(set(inputs) - set(INPUTS))
+        if unknown:
+            raise ConfigError(f"inputs: unknown input(s) {', '.join(unknown)} of model capillary; allowed: "
+                              f"{', '.join(INPUTS)}")
+        radii = self._radii(state, inputs) if "radius_um" in inputs else state.radii
+        q0 = self._q0(inputs["q0"], state.flow, len(radii)) if "q0" in inputs else state.q0
+        same_q0 = (q0 is None and state.q0 is None) or (
+            q0 is not None and state.q0 is not None and torch.equal(q0, state.q0))
+        if not (torch.equal(radii, state.radii) and same_q0):
+            state.radii, state.q0, state.sol = radii, q0, state.flow.solve(radii, q0=q0)
 
     @staticmethod
     def _q0(q0_cm3s, flow: CoupledFlow, members: int | None = None) -> torch.Tensor | None:
@@ -213,6 +240,13 @@ class CapillaryDriver(DriverBase):
 
     def observe(self, state: CapillaryState, names) -> dict[str, torch.Tensor]:
         sol, n1, edges = state.sol, state.flow.n1, state.flow.net.edges
+        budget = {}
+
+        def o2(key):
+            if not budget:
+                budget.update(state.oxygen.budget(state.c, state.oxygen.operators(sol, state.radii)))
+            return m3s_to_cm3s(budget[key])
+
         get = {
             "flow": lambda: m3s_to_cm3s(sol.flow),
             "velocity": lambda: sol.velocity * 1e3,
@@ -221,6 +255,9 @@ class CapillaryDriver(DriverBase):
             "radius": lambda: state.radii * M_TO_UM,
             "po2_segment": lambda: 0.5 * (state.c[:, edges[:, 0]] + state.c[:, edges[:, 1]]) * PA_TO_MMHG,
             "po2_tissue_mean": lambda: state.c[:, n1:].mean(dim=1) * PA_TO_MMHG,
+            "o2_delivery": lambda: o2("delivered"),
+            "o2_consumption": lambda: o2("consumed"),
+            "o2_outflow": lambda: o2("outflow"),
         }
         return {n: get[n]() for n in names}
 
