@@ -38,6 +38,7 @@ from .errors import ConfigError
 
 ENV_DIR = "NGVU_DATA_DIR"
 ENV_URL = "NGVU_DATA_URL"
+ENV_CACHE = "NGVU_CACHE_DIR"  # computed results (arterial beats), see user_cache_dir
 TIMEOUT_S = 30.0  # connect/read timeout of one download
 
 
@@ -91,6 +92,26 @@ def data_dir() -> Path:
     import pooch
 
     return Path(pooch.os_cache("ngvu-torch"))
+
+
+def user_cache_dir(kind: str) -> Path:
+    """The cache directory for computed results of ``kind`` (e.g. ``arterial``: periodic beats):
+    ``$NGVU_CACHE_DIR/kind`` where set (non-empty), else ``pooch.os_cache("ngvu-torch")/kind``. Created on
+    first use; entries are recomputed when missing or unreadable."""
+    env = os.environ.get(ENV_CACHE, "")
+    if env:
+        base = Path(env).expanduser()
+    else:
+        import pooch
+
+        base = Path(pooch.os_cache("ngvu-torch"))
+    path = base / kind
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"cache directory {path}: cannot be created ({e.strerror}); set {ENV_CACHE} to a "
+                          "writable directory") from None
+    return path
 
 
 def cached_path(name: str) -> Path:

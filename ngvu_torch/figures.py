@@ -358,13 +358,15 @@ def hyperemia(ds: xr.Dataset) -> xr.Dataset:
     seg = {"segment": np.flatnonzero(act)}
     r = (stim["radius"].isel(seg) / ctrl["radius"].isel(seg) - 1).mean("segment") * 100
     q = (abs(stim["flow"].isel(seg)) / abs(ctrl["flow"].isel(seg)) - 1).mean("segment") * 100
-    o = stim["po2_tissue_mean"] - ctrl["po2_tissue_mean"]
+    if "po2_tissue_wall" in ds:  # tissue pO2 around the activated segments
+        o = (stim["po2_tissue_wall"].isel(seg) - ctrl["po2_tissue_wall"].isel(seg)).mean("segment")
+    else:
+        o = stim["po2_tissue_mean"] - ctrl["po2_tissue_mean"]
     return xr.Dataset({
         "dilation": r.transpose("member", "time").assign_attrs(units="%", long_name="dilation"),
         "flow_increase": q.transpose("member", "time").assign_attrs(units="%",
                                                                     long_name="flow increase"),
-        "po2_change": o.transpose("member", "time").assign_attrs(units=_units(ds["po2_tissue_mean"]),
-                                                                 long_name="tissue pO2 change"),
+        "po2_change": o.transpose("member", "time").assign_attrs(units="mmHg", long_name="tissue pO2 change"),
     })
 
 

@@ -223,11 +223,12 @@ _REGISTRY = {
     "vascular": "ngvu_torch.cell.unit:VascularModel",
     "arterial": "ngvu_torch.arterial.driver:ArterialDriver",
     "capillary": "ngvu_torch.micro.driver:CapillaryDriver",
+    "coupled": "ngvu_torch.coupled:CoupledModel",
 }
 
 
 def get_model(name: str):
-    """The registered model ``name`` (``synapse``, ``unit``, ``vascular``, ``arterial``, ``capillary``)."""
+    """The registered model ``name`` (``synapse``, ``unit``, ``vascular``, ``arterial``, ``capillary``, ``coupled``)."""
     if name not in _REGISTRY:
         raise ConfigError(f"unknown model {name!r}; allowed: {', '.join(sorted(_REGISTRY))}")
     mod, cls = _REGISTRY[name].split(":")

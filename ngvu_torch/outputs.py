@@ -57,7 +57,10 @@ def run_dataset(driver, params, request, result, extra_attrs: dict | None = None
     variables = {}
     for name, v in result.variables.items():
         units, long_name = driver.variables[name]
-        variables[name] = (("member", *driver.variable_dims(name), "time"), v, units, long_name)
+        dims = ("member", *driver.variable_dims(name), "time")
+        if dims[-3:] == ("y", "x", "time"):  # a field on a plane: CF order (..., time, y, x)
+            dims, v = dims[:-3] + ("time", "y", "x"), v.movedim(-1, -3)
+        variables[name] = (dims, v, units, long_name)
     coords = {"member": ("member", _numpy(request.member_ids), {"long_name": "global member id",
                                                                  "standard_name": "realization"}),
               "time": ("time", _numpy(result.time_s), {"units": "s", "long_name": "time"})}
@@ -73,7 +76,7 @@ def run_dataset(driver, params, request, result, extra_attrs: dict | None = None
                           else dict(request.options))}
     if hasattr(driver, "dt_ms"):
         config["dt_ms"] = driver.dt_ms(params, request)
-    attrs = {"model": driver.name, "preset": params.preset,
+    attrs = {**(driver.run_attrs() if hasattr(driver, "run_attrs") else {}), "model": driver.name, "preset": params.preset,
              "parameters": json.dumps(params.resolved(), sort_keys=True),
              "config": json.dumps(config, sort_keys=True, default=str), **(extra_attrs or {})}
     return dataset(variables, status=result.status, coords=coords, attrs=attrs)

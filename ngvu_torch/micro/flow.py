@@ -244,16 +244,20 @@ class CoupledFlow:
         q = g * (p1[:, e[:, 0]] - p1[:, e[:, 1]])
         area = torch.pi * radii**2
         wss = 4 * self.viscosity(radii) * q.abs() / (torch.pi * radii**3)
-        half = self.coupling.half
-        half_avg = self._sparse_apply(half, p3)  # [B, 2E] sum of w p3 per half
-        seg_area = self._t(np.asarray(half.sum(axis=1)).ravel().reshape(-1, 2).sum(axis=1))
-        tissue_avg = half_avg.reshape(-1, self.net.n_segments, 2).sum(dim=2) / seg_area
-        transmural = 0.5 * (p1[:, e[:, 0]] + p1[:, e[:, 1]]) - tissue_avg
+        transmural = 0.5 * (p1[:, e[:, 0]] + p1[:, e[:, 1]]) - self.wall_average(p3)
         leak = self.p.l_p * (self._t(self.coupling.node_area) * (p1 - self.p.sigma_dpi)
                              - self._sparse_apply(self.coupling.node, p3))
         b0, share, _ = self.boundary_flux(radii, q0)
         bflux = self._boundary_with_leakage(b0, share, leak)
         return FlowSolution(p1, p3, q, q / area, wss, transmural, leak, bflux, q_in, iterations, residual)
+
+    def wall_average(self, f3: torch.Tensor) -> torch.Tensor:
+        """A tissue field ``[B, n_cells]`` averaged over each segment's wall surface (the weights W of
+        :mod:`.coupling`), ``[B, n_seg]``."""
+        half = self.coupling.half
+        half_avg = self._sparse_apply(half, f3)  # [B, 2E] sum of w f per half
+        seg_area = self._t(np.asarray(half.sum(axis=1)).ravel().reshape(-1, 2).sum(axis=1))
+        return half_avg.reshape(-1, self.net.n_segments, 2).sum(dim=2) / seg_area
 
     def _boundary_with_leakage(self, b0, share, leak):
         """b_i with each component's outflow reduced by its net leakage lambda_c."""

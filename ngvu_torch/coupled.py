@@ -1,0 +1,826 @@
+"""The coupled 3D-1D-0D model (model ``coupled``, axis ``segment``): arterial inflow -> Murray tree ->
+capillary flow and tissue -> one NGVU unit per segment -> radii -> flow, two-way per heartbeat.
+
+Per coupling interval T (default the heart period, 1 s; option ``coupling_dt_s``):
+
+  1. the arterial network gives the PICA-like inflow Q0, the mean of its periodic beat at the outlet
+     of vessel 37 (:mod:`ngvu_torch.arterial.pica`: once per distinct arterial parameter set, cached);
+  2. the Murray tree turns Q0 into the capillary inflows Q_in = Q0 (R_in / R_37)^gamma;
+  3. the 3D-1D flow is solved at the radii of that moment (:class:`~ngvu_torch.micro.flow.CoupledFlow`);
+  4. each unit gets its segment's transmural pressure (segment mean vessel pressure minus the tissue
+     pressure averaged over its wall, Pa) and wall shear stress tau = 4 mu(R) |Q| / (pi R^3) (Pries
+     viscosity at the current radius, Pa), held over T (``coupling = "two-way"``); ``"one-way"`` is the
+     authors' pipeline: the units keep their default inputs and their radii drive the flow only;
+  5. oxygen advances over T by implicit steps with that interval's flows and radii;
+  6. the units advance over T (:class:`~ngvu_torch.cell.unit.UnitModel`, multirate);
+  7. their radii go into the flow solve of the next interval (the recorded flow belongs to the
+     recorded radii).
+
+``pulsatile = true`` resolves the beat: each interval (then one beat) is split into ``substeps`` K
+parts, each with its own flow solve at the part's mean of the arterial waveform at the PICA outlet
+(the K values average to Q0 exactly), so the units see a time-varying pressure and shear stress.
+At fixed radii the flow solution is affine in Q0, so the mean of the pulsatile flows equals the
+flow of the mean inflow.
+
+**Baseline calibration** (``paper``, ``units = "full"``; :func:`calibrate`). The unit's synapse drives
+the vascular block one way (astrocytic Ca, cleft Glu) and nothing flows back, so each unit's synapse
+path is fixed by its parameters and random streams. Calibration (a) runs the synapse of every unit
+alone over the calibration window W (``calibration_s``, default min(duration, 60 s)) without stimulus
+and keeps its 50-ms outputs to the vascular block; (b) finds the vascular rest of each unit at its own
+baseline inputs (the flow at the network radii in two-way, the defaults in one-way) and at the time
+mean of its astrocytic Ca over W, and calibrates R0_pas there (resting radius = segment radius); (c)
+replays the vascular block over W with the stored synapse outputs and scales R0_pas and the initial
+radius by R_seg / mean(R). With h = h_over_R R (``wall.constant_area = 0``) and no radius-dependent
+shear term (``nitric_oxide.wss_radius_factor = 0``, set by this model in two-way) the wall equations
+are homogeneous of degree one in (R, R0_pas), so the scaled replay has exactly the segment radius
+as its time mean over W; the spontaneous astrocytic oscillations and the radius fluctuations they
+cause are kept. Cost: the synapse over W once more (the run re-steps the same streams) and one
+vascular replay over W. ``seed`` starts from the authors' initial state (no calibration), as their
+pipeline does; ``units = "vascular"`` (the vascular block alone at its default astrocytic Ca, no
+synapse) is calibrated by its rest at the baseline inputs; ``"frozen"`` holds the network radii.
+
+**Functional hyperemia.** ``stimulus`` (:func:`parse_stimulus`) targets the units of a region (a list
+of segments or a sphere) with a Glu (or GABA) pulse train or bursts; ``control = true`` runs the
+paired control (same member ids, hence the same random streams, no stimulus) in the same batch and
+adds a ``case`` dimension (``stimulus``, ``control``) to every recorded variable. Both cases share
+the calibration (made without stimulus).
+
+Units: segment variables in um, cm^3/s, Pa, mmHg; slices on the central horizontal plane of the
+tissue box (the mean of the two middle cell layers when nz is even) in mmHg and um/s (Darcy speed).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from .cell import synapse as syn_mod
+from .cell.unit import SLOW_DT_MS, SLOW_DT_S, SUBMODELS as UNIT_SUBMODELS, VARIABLES as UNIT_VARIABLES, UnitModel
+from .errors import ConfigError
+from .integrate import status as st
+from .micro import driver as micro_driver
+from .models import DriverBase, Observable
+from .units import PA_TO_MMHG
+
+NETWORK_VARIABLES = {
+    "radius": Observable("um", "segment radius"),
+    "flow": Observable("cm^3/s", "segment flow (from node0 to node1)"),
+    "wss": Observable("Pa", "wall shear stress 4 mu |Q| / (pi R^3)"),
+    "p_transmural": Observable("Pa", "segment mean vessel pressure minus wall-averaged tissue pressure"),
+    "po2_vessel": Observable("mmHg", "vessel pO2, mean of the segment's two nodes"),
+    "pressure_vessel": Observable("mmHg", "vessel pressure at the network nodes"),
+    "po2_tissue_slice": Observable("mmHg", "tissue pO2 on the central horizontal plane"),
+    "pressure_tissue_slice": Observable("mmHg", "tissue (interstitial) pressure on the central horizontal plane"),
+    "velocity_tissue_slice": Observable("um/s", "Darcy speed |K3 grad p3| on the central horizontal plane"),
+    "q0": Observable("cm^3/s", "inflow of the Murray tree (vessel 37), mean over the interval"),
+    "po2_tissue_mean": Observable("mmHg", "tissue pO2, mean over the grid cells"),
+    "po2_tissue_wall": Observable("mmHg", "tissue pO2 next to the segment (averaged over its wall surface)"),
+}
+UNIT_ONLY = {k: v for k, v in UNIT_VARIABLES.items() if k not in NETWORK_VARIABLES}  # radius is the segment's
+VARIABLES = NETWORK_VARIABLES | UNIT_ONLY
+DIMS = {"pressure_vessel": ("node",), "po2_tissue_slice": ("y", "x"), "pressure_tissue_slice": ("y", "x"),
+        "velocity_tissue_slice": ("y", "x"), "q0": (), "po2_tissue_mean": ()}
+DEFAULT_RECORD = tuple(NETWORK_VARIABLES)
+TRACE_VARIABLES = ("v_pre_glu", "v_pre_gaba", "epsc", "ipsc", "psp", "glu_cleft", "gaba_cleft", "glu_free",
+                   "gaba_free")
+TRACE_DT_MS = 0.1  # fine synapse traces of the representative unit
+CASES = ("stimulus", "control")
+COUPLINGS = ("two-way", "one-way")
+UNIT_KINDS = ("full", "vascular", "frozen")
+INFLOWS = ("arterial", "fixed")
+OPTIONS = {"network": "synthetic:0", "coupling": "two-way", "coupling_dt_s": None, "pulsatile": False, "substeps": 10,
+           "units": "full", "inflow": "arterial", "calibrate": True, "calibration_s": 60.0, "stimulus": None,
+           "control": False, "trace_s": 1.0, "representative": True, "vtk_dir": None, "vtk_every_s": 1.0,
+           "vtk_overwrite": False}
+MICRO_OPTIONS = tuple(micro_driver.OPTIONS)  # passed on to the capillary driver (grid, oxygen step, ...)
+
+
+# ---------------------------------------------------------------------------- stimulus regions
+@dataclass(frozen=True)
+class Stimulus:
+    """A pulse train (``burst_n = 1``) or bursts on ``neuron`` (glu | gaba) of the units of a region:
+    ``segments`` (0-based indices) or ``sphere`` (x, y, z, r in um; a segment is inside when its
+    mid-point is). ``rate_hz`` trains (bursts) per second from ``start_s`` for ``duration_s``."""
+
+    segments: tuple[int, ...] | None = None
+    sphere: tuple[float, float, float, float] | None = None
+    neuron: str = "glu"
+    rate_hz: float = 20.0
+    start_s: float = 1.0
+    duration_s: float = 2.0
+    amplitude: float = 10.0  # uA/cm^2
+    width_ms: float = 4.0
+    burst_n: int = 1
+    burst_isi_ms: float = 10.0
+
+    def activated(self, net) -> np.ndarray:
+        """Boolean ``[n_seg]``: the segments of the region."""
+        if self.segments is not None:
+            bad = [s for s in self.segments if not 0 <= s < net.n_segments]
+            if bad:
+                raise ConfigError(f"stimulus: segments {bad} not in 0 .. {net.n_segments - 1} (0-based segment indices "
+                                  f"of the network {net.source})")
+            mask = np.zeros(net.n_segments, dtype=bool)
+            mask[list(self.segments)] = True
+            return mask
+        mid = 0.5 * (net.nodes[net.edges[:, 0]] + net.nodes[net.edges[:, 1]]) * 1e6
+        x, y, z, r = self.sphere
+        mask = np.linalg.norm(mid - np.array([x, y, z]), axis=1) <= r
+        if not mask.any():
+            raise ConfigError(f"stimulus: the sphere centre ({x:g}, {y:g}, {z:g}) um, radius {r:g} um contains no "
+                              "segment mid-point; allowed: a sphere that contains at least one")
+        return mask
+
+    def parameters(self) -> dict[str, float]:
+        """The ``stimulus.*`` values of the activated units (ms and uA/cm^2)."""
+        n = self.neuron
+        return {f"stimulus.{n}_amplitude": self.amplitude, f"stimulus.{n}_width": self.width_ms,
+                f"stimulus.{n}_period": 1e3 / self.rate_hz, f"stimulus.{n}_start": self.start_s * 1e3,
+                f"stimulus.{n}_stop": (self.start_s + self.duration_s) * 1e3, f"stimulus.{n}_burst_n": float(self.burst_n),
+                f"stimulus.{n}_burst_isi": self.burst_isi_ms}
+
+    def as_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items() if v is not None}
+
+
+_STIMULUS_KEYS = {"segments", "sphere", "neuron", "rate_hz", "start_s", "duration_s", "amplitude", "width_ms",
+                  "burst_n", "burst_isi_ms"}
+
+
+def parse_stimulus(spec) -> Stimulus | None:
+    """A :class:`Stimulus` from a dict (spec files) or the command-line string
+    ``"segments=0,3,7;rate_hz=20;start_s=1;duration_s=2"`` / ``"sphere=75,80,70,30;neuron=glu;burst_n=3"``."""
+    if spec is None or isinstance(spec, Stimulus):
+        return spec
+    if isinstance(spec, str):
+        table = {}
+        for part in filter(None, (p.strip() for p in spec.split(";"))):
+            key, eq, value = part.partition("=")
+            if not eq:
+                raise ConfigError(f"--stimulus {spec!r}: part {part!r} is not KEY=VALUE; allowed keys: "
+                                  f"{', '.join(sorted(_STIMULUS_KEYS))}")
+            key = key.strip()
+            if key in ("segments", "sphere"):
+                try:
+                    table[key] = [float(x) for x in value.split(",") if x.strip()]
+                except ValueError:
+                    raise ConfigError(f"--stimulus: {key}={value!r} is not a comma-separated list of numbers") from None
+            else:
+                table[key] = value.strip() if key == "neuron" else _number(value, key)
+        spec = table
+    if not isinstance(spec, dict):
+        raise ConfigError(f"stimulus = {spec!r}; allowed: a table or the string segments=...;rate_hz=...")
+    unknown = sorted(set(spec) - _STIMULUS_KEYS)
+    if unknown:
+        raise ConfigError(f"stimulus: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(_STIMULUS_KEYS))}")
+    if ("segments" in spec) == ("sphere" in spec):
+        raise ConfigError("stimulus: give exactly one region, segments=I,J,... or sphere=X,Y,Z,R (um)")
+    kw = dict(spec)
+    if "segments" in kw:
+        segs = kw["segments"]
+        if not segs or any(float(s) != int(s) for s in segs):
+            raise ConfigError(f"stimulus: segments = {segs!r}; allowed: a non-empty list of integer segment indices")
+        kw["segments"] = tuple(sorted({int(s) for s in segs}))
+    else:
+        sph = kw["sphere"]
+        if len(sph) != 4 or not all(math.isfinite(float(v)) for v in sph) or not float(sph[3]) > 0:
+            raise ConfigError(f"stimulus: sphere = {sph!r}; allowed: X,Y,Z,R in um with R > 0")
+        kw["sphere"] = tuple(float(v) for v in sph)
+    if kw.get("neuron", "glu") not in ("glu", "gaba"):
+        raise ConfigError(f"stimulus: neuron = {kw['neuron']!r}; allowed: glu, gaba")
+    for key, lo, strict in (("rate_hz", 0.0, True), ("start_s", 0.0, False), ("duration_s", 0.0, True),
+                            ("width_ms", 0.0, True), ("burst_isi_ms", 0.0, True)):
+        if key in kw and not (math.isfinite(kw[key]) and (kw[key] > lo if strict else kw[key] >= lo)):
+            raise ConfigError(f"stimulus: {key} = {kw[key]!r}; allowed: a number {'>' if strict else '>='} {lo:g}")
+    if "amplitude" in kw and not (math.isfinite(kw["amplitude"]) and abs(kw["amplitude"]) <= 1000):
+        raise ConfigError(f"stimulus: amplitude = {kw['amplitude']!r}; allowed: |value| <= 1000 uA/cm^2")
+    if "burst_n" in kw:
+        if not (kw["burst_n"] == int(kw["burst_n"]) and 1 <= kw["burst_n"] <= 1000):
+            raise ConfigError(f"stimulus: burst_n = {kw['burst_n']!r}; allowed: an integer in 1 .. 1000")
+        kw["burst_n"] = int(kw["burst_n"])
+    stim = Stimulus(**kw)
+    if stim.burst_n > 1 and (stim.burst_n - 1) * stim.burst_isi_ms + stim.width_ms >= 1e3 / stim.rate_hz:
+        raise ConfigError(f"stimulus: a burst of {stim.burst_n} pulses {stim.burst_isi_ms:g} ms apart does not fit "
+                          f"in the period 1/rate_hz = {1e3 / stim.rate_hz:g} ms")
+    return stim
+
+
+def _number(text: str, key: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise ConfigError(f"--stimulus: {key}={text!r} is not a number") from None
+
+
+# ---------------------------------------------------------------------------- state
+@dataclass
+class CoupledState:
+    """The parts in flight: units (``None`` when frozen), the capillary network, the inflow per member
+    of the batch, the radii (um) and the representative unit's records."""
+
+    units: object
+    micro: micro_driver.CapillaryState
+    q0: torch.Tensor  # [B] cm^3/s, beat mean
+    q_sub: torch.Tensor  # [B, K] cm^3/s, sub-step inflows (pulsatile) or q0[:, None]
+    radius_um: torch.Tensor  # [B, n_seg]
+    cases: int
+    dt_s: float
+    code: torch.Tensor  # int8 [B]
+    t_s: float = 0.0
+    rep: dict = field(default_factory=dict)  # representative unit: name -> list of [cases*M] tensors
+    rep_t: list = field(default_factory=list)
+    trace: dict = field(default_factory=dict)
+    trace_t: list = field(default_factory=list)
+    q0_sum: torch.Tensor | None = None  # interval sum of the sub-step inflows (for the q0 record)
+    vtk: object = None
+    vtk_next_s: float = 0.0
+    info: dict = field(default_factory=dict)  # calibration and arterial facts for the dataset attributes
+
+
+class CoupledModel(DriverBase):
+    """The coupled model (model name ``coupled``). Options (:data:`OPTIONS`): ``network`` (a spec of
+    :func:`ngvu_torch.data.resolve_network`, used when the request has none), ``coupling`` (two-way |
+    one-way), ``coupling_dt_s`` (default the heart period), ``pulsatile``, ``substeps`` (K),
+    ``units`` (full | vascular | frozen), ``inflow`` (arterial | fixed: ``micro.q0``), ``calibrate``,
+    ``calibration_s``, ``stimulus``, ``control``, ``trace_s`` (fine traces of the representative unit
+    over the first seconds, 0: none), ``representative`` (keep the representative unit's variables),
+    ``vtk_dir``/``vtk_every_s``/``vtk_overwrite`` (ParaView output of member 0), the capillary options
+    (``grid``, ``oxygen_dt_s``, ...) and the synapse options (``noise``, ``events``, ...)."""
+
+    name = "coupled"
+    axis = "segment"
+    submodels = UNIT_SUBMODELS + ("micro", "arterial")
+    presets = ("paper", "seed")
+    variables = VARIABLES
+    dims = DIMS
+    inputs = {}
+    grain_name = "the coupling interval"
+    record_unit = "beat"
+    record_dt_ms = 1000.0  # replaced by the coupling interval in request()
+
+    def __init__(self):
+        self.unit = UnitModel()
+        self.micro = micro_driver.CapillaryDriver()
+        self._opts = None
+
+    # ------------------------------------------------------------------ options and layout
+    def parse_options(self, options: dict) -> dict:
+        own = {k: v for k, v in options.items() if k in OPTIONS}
+        micro = {k: v for k, v in options.items() if k in MICRO_OPTIONS}
+        rest = {k: v for k, v in options.items() if k not in OPTIONS and k not in MICRO_OPTIONS}
+        o = OPTIONS | own
+        for key, allowed in (("coupling", COUPLINGS), ("units", UNIT_KINDS), ("inflow", INFLOWS)):
+            if o[key] not in allowed:
+                raise ConfigError(f"options: {key} = {o[key]!r}; allowed: {', '.join(allowed)}")
+        for key in ("pulsatile", "calibrate", "control", "representative", "vtk_overwrite"):
+            if not isinstance(o[key], bool):
+                raise ConfigError(f"options: {key} = {o[key]!r}; allowed: true, false")
+        for key, lo, strict in (("calibration_s", 0.0, False), ("trace_s", 0.0, False), ("vtk_every_s", 0.0, True)):
+            v = o[key]
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                    and (v > lo if strict else v >= lo)):
+                raise ConfigError(f"options: {key} = {v!r}; allowed: a finite number {'>' if strict else '>='} {lo:g} s")
+        dt = o["coupling_dt_s"]
+        if dt is not None and not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and math.isfinite(dt)
+                                   and dt > 0):
+            raise ConfigError(f"options: coupling_dt_s = {dt!r}; allowed: a finite number > 0 s (a multiple of "
+                              f"{SLOW_DT_MS:g} ms and of the oxygen step)")
+        k = o["substeps"]
+        if not (isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1):
+            raise ConfigError(f"options: substeps = {k!r}; allowed: an integer >= 1")
+        if not isinstance(o["network"], str):
+            raise ConfigError(f"options: network = {o['network']!r}; allowed: brain99, synthetic:SEED or a path")
+        stim = parse_stimulus(o["stimulus"])
+        if o["control"] and stim is None:
+            raise ConfigError("options: control = true needs a stimulus (the control is the run without it)")
+        if o["vtk_dir"] is not None and not isinstance(o["vtk_dir"], str):
+            raise ConfigError(f"options: vtk_dir = {o['vtk_dir']!r}; allowed: a directory path")
+        out = {**o, "substeps": int(k), "stimulus": stim}
+        out |= self.micro.parse_options(micro) | {"oxygen_preset": micro.get("oxygen_preset")}  # None: the run's preset
+        if o["units"] == "full":
+            out |= self.unit.parse_options(rest)
+        elif rest:
+            raise ConfigError(f"options: {', '.join(sorted(rest))} are options of the NGVU unit; with units = "
+                              f"{o['units']!r} allowed: {', '.join(sorted(OPTIONS) + list(MICRO_OPTIONS))}")
+        return out
+
+    def request(self, params, *, options=None, **kwargs):
+        """:meth:`DriverBase.request` with the options parsed first (the network spec and the cases)."""
+        self._opts = self.parse_options(dict(options or {}))
+        request = super().request(params, options=options, **kwargs)
+        if request.record_dt_ms is None or kwargs.get("record_dt_ms") is None:
+            request.record_dt_ms = self.grain_ms(params, request)
+        self._check(params, request)
+        return request
+
+    def layout(self, n_units, network, inputs):
+        """One unit per segment of ``network`` (a :class:`~ngvu_torch.micro.network.Network`, a path or
+        a spec ``brain99`` | ``synthetic:SEED``; default the ``network`` option)."""
+        from .data import resolve_network
+        from .micro.network import Network
+
+        if inputs:
+            raise ConfigError(f"inputs: model coupled takes no inputs (got {', '.join(inputs)}); the network sets "
+                              "the radii")
+        spec = network if network is not None else (self._opts or OPTIONS)["network"]
+        net = spec if isinstance(spec, Network) else resolve_network(spec)
+        if n_units is not None and n_units != net.n_segments:
+            raise ConfigError(f"n_units = {n_units!r} but the network {net.source} has {net.n_segments} segments; "
+                              "allowed: None or that number")
+        return net.n_segments, {}, net
+
+    def _network(self, request):
+        return request.network if request.network is not None else self.layout(None, None, {})[2]
+
+    def grain_ms(self, params, request) -> float:
+        """The coupling interval (ms): ``coupling_dt_s``, default the heart period ``arterial.period``."""
+        o = self.parse_options(request.options) if request is not None else OPTIONS
+        dt = o["coupling_dt_s"] if o["coupling_dt_s"] is not None else params.value("arterial.period")
+        return float(dt) * 1e3
+
+    def _check(self, params, request) -> None:
+        o = self.parse_options(request.options)
+        grain = self.grain_ms(params, request)
+        dt_ox = o["oxygen_dt_s"] * 1e3
+        if o["pulsatile"]:
+            period = params.value("arterial.period") * 1e3
+            if abs(grain - period) > 1e-9 * period:
+                raise ConfigError(f"options: pulsatile needs coupling_dt_s = the heart period {period * 1e-3:g} s "
+                                  f"(got {grain * 1e-3:g} s)")
+            from .arterial.pica import SAMPLES
+            if SAMPLES % o["substeps"]:
+                raise ConfigError(f"options: substeps = {o['substeps']} must divide the {SAMPLES} samples of the beat")
+        for what, g in ((f"the vascular exchange step {SLOW_DT_MS:g} ms", SLOW_DT_MS), (f"the oxygen step {dt_ox:g} ms", dt_ox)):
+            step = grain / (o["substeps"] if o["pulsatile"] else 1)
+            if abs(step / g - round(step / g)) > 1e-9 or round(step / g) < 1:
+                raise ConfigError(f"options: coupling interval {grain:g} ms" + (f" / substeps {o['substeps']}"
+                                  if o["pulsatile"] else "") + f" must be a multiple of {what}")
+        bad = [n for n in request.record if n in UNIT_ONLY and n not in _unit_kind_variables(o["units"])]
+        if bad:
+            raise ConfigError(f"record: {', '.join(bad)} need units = full (the synapse); with units = "
+                              f"{o['units']!r} allowed: {', '.join(sorted(set(NETWORK_VARIABLES) | set(_unit_kind_variables(o['units']))))}")
+        micro_names = [n for n in list(request.per_member) + list(request.per_unit) if n.startswith("micro.")]
+        if micro_names:
+            raise ConfigError(f"per_member/per_unit: {', '.join(micro_names)}: the capillary parameters are shared "
+                              "by the batch; allowed: unit and arterial parameters")
+        art_unit = [n for n in request.per_unit if n.startswith("arterial.")]
+        if art_unit:
+            raise ConfigError(f"per_unit: {', '.join(art_unit)}: arterial parameters are per member")
+        if request.dt_ms is not None and o["units"] != "full":
+            raise ConfigError(f"dt_ms = {request.dt_ms!r}: only the synapse (units = full) takes a step")
+
+    def variable_dims(self, name: str) -> tuple[str, ...]:
+        dims = self.dims.get(name, (self.axis,))
+        return (("case",) + dims) if self._opts is not None and self._opts["control"] else dims
+
+    def default_record(self, params) -> tuple[str, ...]:
+        return DEFAULT_RECORD
+
+    def auto_compile(self, params, request) -> bool:
+        o = self.parse_options(request.options)
+        return o["units"] == "full" and self.unit.auto_compile(params, self._unit_request(params, request, o, 1))
+
+    def resolved_options(self, params, request) -> dict:
+        o = self.parse_options(request.options)
+        out = {k: v for k, v in o.items() if k != "stimulus"}
+        out["stimulus"] = o["stimulus"].as_dict() if o["stimulus"] is not None else None
+        out["coupling_dt_s"] = self.grain_ms(params, request) * 1e-3
+        out["oxygen_preset"] = self._micro_options(params, o)["oxygen_preset"]
+        if o["units"] == "full":
+            out |= self.unit.resolved_options(params, self._unit_request(params, request, o, 1))
+        return out
+
+    def dt_ms(self, params, request):
+        o = self.parse_options(request.options)
+        return self.unit.dt_ms(params, self._unit_request(params, request, o, 1)) if o["units"] == "full" else None
+
+    # ------------------------------------------------------------------ requests of the parts
+    def _unit_request(self, params, request, o, cases: int, stimulus: bool = True):
+        """The request of the units: ``cases`` copies of the members (stimulus first, then control), one
+        unit per segment at the network radius, the stimulus as per-unit parameters of the activated units."""
+        net = self._network(request)
+        m, n = request.members, net.n_segments
+        per_member = {k: v for k, v in request.per_member.items() if not k.startswith("arterial.")}
+        per_unit = dict(request.per_unit)
+        stim = o["stimulus"] if stimulus else None
+        if stim is not None:
+            mask = torch.as_tensor(stim.activated(net))
+            clash = sorted(set(stim.parameters()) & set(per_unit))
+            if clash:
+                raise ConfigError(f"per_unit: {', '.join(clash)} are set by the stimulus; allowed: one of the two")
+            for name, value in stim.parameters().items():
+                params[name].check(value, f"stimulus ({name})")
+                base = torch.full((m, n), params.value(name), dtype=torch.float64)
+                per_unit[name] = torch.where(mask, torch.tensor(value, dtype=torch.float64), base)
+        if cases == 2:  # the control: the same members without the stimulus
+            per_member = {k: v.repeat(2) for k, v in per_member.items()}
+            per_unit = {k: torch.cat([v, request.per_unit.get(k, torch.full_like(v, params.value(k)))])
+                        for k, v in per_unit.items()}
+        inputs = {"radius_um": torch.as_tensor(net.radii_um, dtype=torch.float64).expand(m * cases, n)}
+        options = {k: v for k, v in request.options.items() if k not in OPTIONS and k not in MICRO_OPTIONS}
+        return replace(request, member_ids=request.member_ids.repeat(cases), n_units=n, per_member=per_member,
+                       per_unit=per_unit, inputs=inputs, options=options, network=None, record=())
+
+    @staticmethod
+    def _micro_options(params, o) -> dict:
+        """The capillary options; the oxygen preset defaults to the run's preset (``paper``: physiological
+        transport with haemoglobin, ``seed``: the released code's), ``seed`` when only ``hill`` is given."""
+        mo = {k: o[k] for k in MICRO_OPTIONS}
+        if mo["oxygen_preset"] is None:
+            mo["oxygen_preset"] = "seed" if (mo["hill"] or params.preset == "seed") else "paper"
+        return mo
+
+    def _vascular_params(self, params, o):
+        """Two-way: the network supplies the wall shear stress, so its radius-dependent stand-in is off."""
+        if o["coupling"] == "two-way":
+            return params.with_values({"nitric_oxide.wss_radius_factor": 0.0}, "coupled two-way")
+        return params
+
+    # ------------------------------------------------------------------ init
+    def init(self, params, request) -> CoupledState:
+        o = self.parse_options(request.options)
+        self._opts = o
+        self._check(params, request)
+        net = self._network(request)
+        if request.n_units != net.n_segments:
+            raise ConfigError(f"n_units = {request.n_units!r} but the network {net.source} has {net.n_segments} "
+                              "segments (one unit per segment)")
+        cases = 2 if o["control"] else 1
+        m = request.members
+        dt_s = self.grain_ms(params, request) * 1e-3
+        info = {}
+        q0, q_sub = self._inflow(params, request, o, info)
+        q0, q_sub = q0.repeat(cases), q_sub.repeat(cases, 1)
+        micro_req = replace(request, member_ids=request.member_ids.repeat(cases), n_units=net.n_segments,
+                            per_member={}, per_unit={}, network=net, record=(),
+                            inputs={"q0": q0}, options=self._micro_options(params, o), dt_ms=None)
+        micro = self.micro.init(params, micro_req)
+        radius = torch.as_tensor(net.radii_um, dtype=request.dtype, device=request.device).expand(m * cases, -1).clone()
+        units = None
+        if o["units"] != "frozen":
+            units = self._init_units(params, request, o, cases, micro, info)
+        code = torch.zeros(m * cases, dtype=torch.int8, device=request.device)
+        state = CoupledState(units, micro, q0.to(request.device), q_sub.to(request.device), radius, cases, dt_s, code,
+                             info=info)
+        self._info = info
+        if units is not None:
+            state.radius_um = self._unit_radius(state)
+            self._set_flow(state, state.q0)
+        info["representative_segment"] = self._rep_index(state)
+        if o["vtk_dir"] is not None:
+            from .vtk import VtkSeries
+
+            state.vtk = VtkSeries(o["vtk_dir"], overwrite=o["vtk_overwrite"])
+            self._write_vtk(state)
+        return state
+
+    def _inflow(self, params, request, o, info):
+        """Q0 ``[M]`` and the sub-step inflows ``[M, K]`` (cm^3/s)."""
+        m, k = request.members, (o["substeps"] if o["pulsatile"] else 1)
+        if o["inflow"] == "fixed":
+            q0 = torch.full((m,), params.value("micro.q0"), dtype=torch.float64)
+            info["inflow"] = f"fixed micro.q0 = {params.value('micro.q0'):g} cm^3/s"
+            return q0, q0[:, None].expand(m, k).clone()
+        from .arterial.pica import pica_beats, sub_step_inflows
+
+        base = params.values("arterial")
+        sets = []
+        for i in range(m):
+            v = dict(base)
+            for name, col in request.per_member.items():
+                if name.startswith("arterial."):
+                    v[name.split(".", 1)[1]] = float(col[i])
+            sets.append(v)
+        beats = pica_beats(sets, progress=request.progress)
+        self._beats = beats
+        q0 = torch.tensor([b.q0 for b in beats], dtype=torch.float64)
+        q_sub = torch.stack([sub_step_inflows(b, k) if o["pulsatile"] else torch.tensor([b.q0], dtype=torch.float64)
+                             for b in beats])
+        info["inflow"] = "arterial network, periodic beat at the outlet of vessel 37"
+        info["arterial_beats"] = [b.beats for b in beats]
+        info["arterial_status"] = [b.status for b in beats]
+        return q0, q_sub
+
+    def _init_units(self, params, request, o, cases, micro, info):
+        vparams = self._vascular_params(params, o)
+        sol = micro.sol
+        baseline = {}
+        if o["coupling"] == "two-way":
+            baseline = {"p_transmural": sol.transmural.double().cpu(), "wss": sol.wall_shear_stress.double().cpu()}
+        if o["units"] == "vascular":
+            from .cell.unit import _vascular_state
+
+            req = self._unit_request(params, request, o, cases)
+            req.inputs = req.inputs | baseline
+            state = _vascular_state(vparams, req, "paper" if params.preset == "paper" else params.preset,
+                                    request.compile)
+            info["calibration"] = "vascular rest at the baseline inputs" if params.preset == "paper" else "none"
+            return state
+        req = self._unit_request(params, request, o, cases)
+        req.inputs = req.inputs | baseline
+        state = self.unit.init(vparams, req)
+        if params.preset == "paper" and o["calibrate"]:
+            window = min(o["calibration_s"], request.duration_s)
+            calibrate(self.unit, vparams, self._unit_request(params, request, o, 1, stimulus=False), state, window,
+                      baseline, cases, info, progress=request.progress)
+        else:
+            info["calibration"] = ("rest at the baseline inputs and smc_ec.ca_astro_rest" if params.preset == "paper"
+                                   else "none (the authors' initial state)")
+        return state
+
+    # ------------------------------------------------------------------ advance
+    def advance(self, state: CoupledState, duration_s: float, inputs=None) -> CoupledState:
+        if inputs:
+            raise ConfigError(f"inputs: model coupled takes no inputs (got {', '.join(inputs)})")
+        o = self._opts
+        k = round(duration_s / state.dt_s)
+        if k < 1 or abs(k * state.dt_s - duration_s) > 1e-9 * max(1.0, duration_s):
+            raise ConfigError(f"duration_s = {duration_s!r}: allowed: a multiple of the coupling interval {state.dt_s:g} s")
+        state.q0_sum = torch.zeros_like(state.q0)
+        for _ in range(k):
+            self._interval(state, o)
+        state.q0_sum /= k
+        return state
+
+    def _interval(self, state: CoupledState, o) -> None:
+        n_sub = state.q_sub.shape[1]
+        sub_s = state.dt_s / n_sub
+        for j in range(n_sub):
+            if n_sub > 1:
+                self._set_flow(state, state.q_sub[:, j])
+            state.q0_sum += state.q_sub[:, j] / n_sub
+            sol = state.micro.sol
+            net_inputs = None
+            if o["coupling"] == "two-way":
+                net_inputs = {"p_transmural": sol.transmural, "wss": sol.wall_shear_stress}
+            self.micro.advance(state.micro, sub_s)
+            if state.units is not None:
+                self._advance_units(state, sub_s, net_inputs, o)
+                state.radius_um = self._unit_radius(state)
+            state.t_s += sub_s
+        self._set_flow(state, state.q0)
+        if state.vtk is not None and state.t_s >= state.vtk_next_s - 1e-9:
+            self._write_vtk(state)
+
+    def _advance_units(self, state, duration_s, net_inputs, o) -> None:
+        units = state.units
+        m_all = state.radius_um.shape[0]
+        n = state.radius_um.shape[1]
+        shaped = None if net_inputs is None else {k: v.reshape(m_all, n) for k, v in net_inputs.items()}
+        if o["units"] == "vascular":
+            self.unit._hold(units, shaped)
+            for _ in range(round(duration_s / SLOW_DT_S)):
+                UnitModel.vascular_window(units, {})
+            return
+        self.unit._hold(units.vascular, shaped)
+        rep = self._rep_index(state) if o["representative"] else None
+        for _ in range(round(duration_s / SLOW_DT_S)):
+            tracing = rep is not None and state.t_s < o["trace_s"] - 1e-9
+            u = self._synapse_window(state, rep, tracing)
+            UnitModel.vascular_window(units.vascular, u)
+            state.t_s += SLOW_DT_S
+            if rep is not None:
+                self._record_rep(state, rep)
+        state.t_s -= duration_s  # the interval loop counts the time
+
+    def _synapse_window(self, state, rep, tracing: bool):
+        """One exchange window of the synapse; in the trace period in pieces of :data:`TRACE_DT_MS` with the
+        representative unit's fast variables recorded after each (the window sums are added up)."""
+        if not tracing:
+            return self.unit.synapse_window(state.units)
+        pieces = round(SLOW_DT_MS / TRACE_DT_MS)
+        syn = self.unit.synapse
+        s = state.units.synapse
+        total = None
+        for i in range(pieces):
+            s = syn.advance(s, SLOW_DT_S / pieces)
+            total = dict(s.sums) if total is None else {k: total[k] + v for k, v in s.sums.items()}
+            obs = syn.observe(s, TRACE_VARIABLES)
+            for name in TRACE_VARIABLES:
+                state.trace.setdefault(name, []).append(obs[name][:, rep].clone())
+            state.trace_t.append(state.t_s + (i + 1) * TRACE_DT_MS * 1e-3)
+        s.sums = total
+        state.units.synapse = s
+        state.units.vascular.code = st.merge(state.units.vascular.code, s.code[: s.batch])
+        return self.unit.window_inputs(s)
+
+    def _record_rep(self, state, rep) -> None:
+        names = list(UNIT_VARIABLES)
+        obs = self.unit.observe(state.units, names)
+        for name in names:
+            state.rep.setdefault(name, []).append(obs[name][:, rep].clone())
+        state.rep_t.append(state.t_s)
+
+    def _rep_index(self, state) -> int:
+        """The representative unit: the inflow segment of the component with the largest inlet radius."""
+        bc = state.micro.flow.bc
+        r = state.micro.flow.net.radii[bc.inlet_segment]
+        return int(bc.inlet_segment[int(np.argmax(r))])
+
+    def _unit_radius(self, state) -> torch.Tensor:
+        units = state.units
+        v = units if self._opts["units"] == "vascular" else units.vascular
+        obs = v.vas.observables(v.y)
+        return obs["radius"].reshape(state.radius_um.shape).to(state.radius_um.dtype)
+
+    def _set_flow(self, state, q0) -> None:
+        """Flow at the current radii and inflow ``q0`` [B] (cm^3/s); a member whose radii leave the Pries
+        law's range keeps its last valid radii (capillary status OUT_OF_RANGE)."""
+        self.micro.set_inputs(state.micro, {"radius_um": state.radius_um, "q0": q0})
+
+    def _write_vtk(self, state) -> None:
+        micro, n1 = state.micro, state.micro.flow.n1
+        obs = self.micro.observe(micro, ["radius", "flow", "po2_segment"])
+        grid = micro.flow.grid
+        vel = micro.flow.darcy_velocity(micro.sol.p_tissue[:1])[0] * 1e6  # [3, z, y, x] um/s
+        state.vtk.write(state.t_s, net=micro.flow.net,
+                        network_data={"radius": obs["radius"][0], "flow": obs["flow"][0], "po2": obs["po2_segment"][0]},
+                        grid=grid, tissue_data={"po2": micro.c[0, n1:] * PA_TO_MMHG,
+                                                "pressure": micro.sol.p_tissue[0] * PA_TO_MMHG, "velocity": vel})
+        state.vtk_next_s = state.t_s + self._opts["vtk_every_s"]
+
+    # ------------------------------------------------------------------ observe
+    def observe(self, state: CoupledState, names) -> dict[str, torch.Tensor]:
+        micro, grid = state.micro, state.micro.flow.grid
+        n1 = micro.flow.n1
+        b = state.radius_um.shape[0]
+        nz, ny, nx = grid.zyx
+
+        def plane(f):  # [B, n_cells] -> [B, ny, nx] on the central horizontal plane
+            f = f.reshape(b, nz, ny, nx)
+            return f[:, nz // 2] if nz % 2 else 0.5 * (f[:, nz // 2 - 1] + f[:, nz // 2])
+
+        def speed():
+            v = torch.as_tensor(micro.flow.darcy_velocity(micro.sol.p_tissue), dtype=micro.c.dtype)
+            return plane((v.norm(dim=1) * 1e6).reshape(b, -1))
+
+        base = {"flow": "flow", "wss": "wall_shear_stress", "p_transmural": "transmural_pressure",
+                "po2_vessel": "po2_segment", "po2_tissue_mean": "po2_tissue_mean"}
+        got = self.micro.observe(micro, [base[n] for n in names if n in base])
+        get = {
+            "radius": lambda: state.radius_um,  # the units' radii (bitwise; the flow holds the last valid ones)
+            "p_transmural": lambda: got["transmural_pressure"] / PA_TO_MMHG,
+            "pressure_vessel": lambda: micro.sol.p_vessel * PA_TO_MMHG,
+            "po2_tissue_slice": lambda: plane(micro.c[:, n1:] * PA_TO_MMHG),
+            "pressure_tissue_slice": lambda: plane(micro.sol.p_tissue * PA_TO_MMHG),
+            "velocity_tissue_slice": speed,
+            "q0": lambda: state.q0_sum if state.q0_sum is not None else state.q0,
+            "po2_tissue_wall": lambda: micro.flow.wall_average(micro.c[:, n1:]) * PA_TO_MMHG,
+        }
+        unit_names = [n for n in names if n in UNIT_ONLY]
+        unit_obs = {}
+        if unit_names:
+            unit_obs = (self.unit._observe_vascular(state.units, unit_names) if self._opts["units"] == "vascular"
+                        else self.unit.observe(state.units, unit_names))
+        out = {}
+        for n in names:
+            if n in unit_obs:
+                x = unit_obs[n].reshape(b, -1)
+            elif n in get:
+                x = get[n]()
+            else:
+                x = got[base[n]]
+            out[n] = self._cases(state, x)
+        return out
+
+    def _cases(self, state, x: torch.Tensor) -> torch.Tensor:
+        """``[cases * M, ...]`` -> ``[M, cases, ...]`` when the control runs along."""
+        if state.cases == 1:
+            return x
+        m = x.shape[0] // state.cases
+        return x.reshape(state.cases, m, *x.shape[1:]).transpose(0, 1)
+
+    def status(self, state: CoupledState) -> torch.Tensor:
+        code = self.micro.status(state.micro)
+        if state.units is not None:
+            v = state.units if self._opts["units"] == "vascular" else state.units.vascular
+            code = st.merge(code, st.per_member(v.code, state.radius_um.shape[1]))
+        m = code.shape[0] // state.cases
+        out = code[:m]
+        for c in range(1, state.cases):
+            out = st.merge(out, code[c * m:(c + 1) * m])
+        return out
+
+    def coords(self, request) -> dict:
+        net = self._network(request)
+        o = self._opts or self.parse_options(request.options)
+        from .micro.grid import Grid3D
+
+        grid = Grid3D.around(net.nodes, o["grid"])
+        out = {"segment": ("segment", np.arange(net.n_segments), {"long_name": "segment index"}),
+               "segment_nodes": (("segment", "end"), net.edges, {"long_name": "node indices (node0, node1)"}),
+               "segment_radius": ("segment", net.radii_um, {"units": "um", "long_name": "network (baseline) radius"}),
+               "node": ("node", np.arange(net.n_nodes), {"long_name": "node index"}),
+               "y": ("y", grid.axis_centres(1) * 1e6, {"units": "um", "long_name": "y of the cell centres"}),
+               "x": ("x", grid.axis_centres(0) * 1e6, {"units": "um", "long_name": "x of the cell centres"})}
+        if o["control"]:
+            out["case"] = ("case", list(CASES), {"long_name": "stimulus run or paired control"})
+        if o["stimulus"] is not None:
+            out["activated"] = ("segment", o["stimulus"].activated(net), {"long_name": "segment in the stimulus region"})
+        return out
+
+    def extras(self, state: CoupledState):
+        """The representative unit's records, the fine traces and the arterial beat along the path."""
+        variables, coords = {}, {}
+        m = state.radius_um.shape[0] // state.cases
+        if state.rep_t:
+            coords["unit_time"] = ("unit_time", np.asarray(state.rep_t), {"units": "s", "long_name": "time"})
+            for name, vals in state.rep.items():
+                units, long_name = UNIT_VARIABLES[name]
+                variables[f"unit_{name}"] = (("member", "unit_time"), torch.stack(vals, dim=-1)[:m], units,
+                                             f"{long_name} (representative unit)")
+        if state.trace_t:
+            coords["trace_time"] = ("trace_time", np.asarray(state.trace_t), {"units": "s", "long_name": "time"})
+            for name, vals in state.trace.items():
+                units, long_name = UNIT_VARIABLES[name]
+                variables[f"trace_{name}"] = (("member", "trace_time"), torch.stack(vals, dim=-1)[:m], units,
+                                              f"{long_name} (representative unit, every {TRACE_DT_MS:g} ms)")
+        beats = getattr(self, "_beats", None)
+        if beats:
+            b0 = beats[0]
+            s = np.arange(b0.q_outlet.size)
+            coords |= {"vessel": ("vessel", np.asarray(b0.path), {"long_name": "arterial vessel on the path to vessel 37"}),
+                       "vessel_name": ("vessel", list(b0.names)),
+                       "sample": ("sample", s, {"long_name": "sample k of the beat"}),
+                       "sample_phase": ("sample", s / s.size, {"units": "1", "long_name": "(t - t_beat) / T"})}
+            variables["arterial_pressure"] = (("member", "vessel", "sample"), np.stack([b.pressure for b in beats]),
+                                              "mmHg", "transmural pressure over the periodic beat (vessel mid-point)")
+            variables["arterial_flow"] = (("member", "vessel", "sample"), np.stack([b.flow for b in beats]),
+                                          "cm^3/s", "volume flow over the periodic beat (vessel mid-point)")
+        return variables, coords
+
+    def run_attrs(self) -> dict:
+        """Facts of the run for the dataset attributes: the calibration and the arterial inflow."""
+        import json
+
+        info = getattr(self, "_info", {})
+        out = {"coupled": json.dumps(info, sort_keys=True, default=str)}
+        if "representative_segment" in info:
+            out["representative_segment"] = info["representative_segment"]
+        return out
+
+
+def _unit_kind_variables(kind: str) -> tuple[str, ...]:
+    if kind == "full":
+        return tuple(UNIT_ONLY)
+    if kind == "vascular":
+        from .cell.vascular import OBSERVABLES
+
+        return tuple(n for n in OBSERVABLES if n in UNIT_ONLY)
+    return ()
+
+
+# ---------------------------------------------------------------------------- calibration
+def calibrate(unit: UnitModel, params, request, state, window_s: float, baseline: dict, cases: int, info: dict,
+              progress: bool = False) -> None:
+    """Calibrate the vascular state of ``state`` (a :class:`~ngvu_torch.cell.unit.UnitState` of ``cases``
+    copies of the members of ``request``) so that each unit's time-mean radius over ``window_s`` equals its
+    segment radius at the ``baseline`` network inputs (module docstring). Facts go into ``info``."""
+    from tqdm.auto import tqdm
+
+    from .cell import vascular as vas_mod
+
+    n_win = round(window_s / SLOW_DT_S)
+    info["calibration"] = "none (calibration window shorter than one exchange window)"
+    if n_win < 1:
+        return
+    s = unit.synapse.init(params, unit._synapse_request(request))
+    batch = s.batch
+    ca = torch.empty(n_win, batch, dtype=torch.float64)
+    glu = torch.empty(n_win, batch, dtype=torch.float64)
+    with tqdm(total=2 * n_win, desc="calibration", unit="window", disable=not progress, leave=False) as bar:
+        for k in range(n_win):
+            s = unit.synapse.advance(s, SLOW_DT_S)
+            u = unit.window_inputs(s)
+            ca[k], glu[k] = u["ca_astro"].double().cpu(), u["glu_cleft"].double().cpu()
+            bar.update(1)
+        v = state.vascular
+        vas = v.vas
+        dev, dtype = v.y.device, v.y.dtype
+        tile = lambda x: x.repeat(cases).to(device=dev)  # noqa: E731  (the control shares the calibration)
+        mean_ca = tile(ca.mean(dim=0))
+        target = tile(request.inputs["radius_um"].reshape(-1).double())
+        rest_inputs = {"ca_astro": mean_ca} | {k: x.reshape(-1).to(dev) for k, x in baseline.items()}
+        y0 = vas.init_state(v.p.double(), target, rest_inputs).to(dtype)
+        syn_code = s.code[:batch].repeat(cases).to(dev)
+        y, code, r_sum = y0.clone(), st.merge(v.code.clone(), syn_code), torch.zeros_like(target)
+        i_r = vas_mod.SCHEMA.idx["radius"]
+        for k in range(n_win):
+            u = {"ca_astro": tile(ca[k]).to(dtype), "glu_cleft": tile(glu[k]).to(dtype)}
+            y, code = vas.advance(y, v.p, u | v.net_inputs, SLOW_DT_S, code)
+            r_sum += y[i_r].double()
+            bar.update(1)
+    mean_r = r_sum / n_win
+    factor = (target / mean_r).to(dtype)
+    y0[i_r] *= factor
+    y0[vas_mod.SCHEMA.idx["r0_pas"]] *= factor
+    v.y = torch.where(st.fatal(code)[None], v.y, y0)
+    v.code = st.merge(v.code, code)
+    info["calibration"] = (f"time-mean radius over the first {n_win * SLOW_DT_S:g} s = segment radius: rest at the "
+                           "baseline inputs and the astrocyte's time-mean Ca, then R0_pas scaled by one vascular replay")
+    info["calibration_window_s"] = n_win * SLOW_DT_S
+    info["calibration_factor_range"] = [float(factor.min()), float(factor.max())]
+    info["calibration_mean_ca_astro_uM"] = [float(mean_ca.min()), float(mean_ca.max())]

@@ -1,0 +1,193 @@
+"""The coupled 3D-1D-0D loop (ngvu_torch.coupled): mass balance, consistency with the parts, feedback,
+pulsatile inflow, stimulus regions, the store and the CLI. The full-unit checks that need minutes
+(baseline consistency over 60 s, coupling convergence over 20 s, hyperemia) are opt-in
+(NGVU_LONG=1, -k coupled_long); CI runs the loop with the vascular block alone (no synapse) and frozen
+units on a small network, and the seed unit for one exchange window."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+import xarray as xr
+
+import ngvu_torch as ngvu
+from ngvu_torch.arterial.pica import PicaBeat, sub_step_inflows
+from ngvu_torch.cli import main
+from ngvu_torch.coupled import parse_stimulus
+from ngvu_torch.errors import ConfigError
+from ngvu_torch.micro.synthetic import synthetic_network
+from ngvu_torch.models import get_model
+from ngvu_torch.params import load_params
+
+LONG = os.environ.get("NGVU_LONG") == "1"
+SMALL = dict(n_segments=12, n_boundary=4, n_loops=1, through_vessel=False)
+FAST = {"inflow": "fixed", "grid": 8, "oxygen_preset": "seed"}  # the linear oxygen: fast steady solves
+
+
+@pytest.fixture(scope="module")
+def net():
+    return synthetic_network(1, **SMALL)
+
+
+def _driver(net, preset="paper", members=1, duration_s=2.0, **options):
+    model = get_model("coupled")
+    params = load_params(model.submodels, preset)
+    request = model.request(params, member_ids=torch.arange(members), duration_s=duration_s, network=net,
+                            record=("radius",), options=FAST | options)
+    return model, params, request
+
+
+def test_mass_balance_at_every_node_in_every_beat(net):
+    model, params, request = _driver(net, units="vascular")
+    state = model.init(params, request)
+    state.q0 = state.q0 * 1.5  # a change of the inflow after the calibration: the units respond
+    for _ in range(3):
+        model.advance(state, 1.0)
+        sol, flow = state.micro.sol, state.micro.flow
+        e = flow.net.edges
+        net_out = torch.zeros_like(sol.p_vessel).index_add_(1, torch.as_tensor(e[:, 0]), sol.flow)
+        net_out.index_add_(1, torch.as_tensor(e[:, 1]), -sol.flow)
+        residual = net_out + sol.leakage - sol.boundary_flux  # out through segments + wall leakage = boundary in
+        scale = sol.flow.abs().max()
+        assert float(residual.abs().max() / scale) < 1e-9
+        assert float((sol.boundary_flux.sum() - sol.leakage.sum()).abs() / scale) < 1e-9  # closed tissue
+
+
+def test_frozen_units_give_the_flows_of_ngvu_micro(net):
+    model, params, request = _driver(net, units="frozen")
+    state = model.init(params, request)
+    model.advance(state, 1.0)
+    got = model.observe(state, ["flow", "wss", "p_transmural"])
+    ref = get_model("capillary").init(params, get_model("capillary").request(
+        params, member_ids=torch.arange(1), duration_s=1.0, network=net, record=("flow",),
+        options={"grid": 8, "oxygen_preset": "seed"}))
+    np.testing.assert_allclose(got["flow"].numpy(), ngvu.models.get_model("capillary").observe(ref, ["flow"])["flow"],
+                               rtol=1e-10, atol=0)
+    np.testing.assert_allclose(got["wss"].numpy(), ref.sol.wall_shear_stress.numpy(), rtol=1e-10)
+    np.testing.assert_allclose(got["p_transmural"].numpy(), ref.sol.transmural.numpy(), rtol=1e-10)
+    # oxygen with the radii frozen stays on the steady solve it started from (a fixed point of the implicit step)
+    steady = torch.cat([ref.c[:, : ref.flow.n1], ref.c[:, ref.flow.n1:]], 1)
+    assert float((state.micro.c - steady).abs().max() / steady.abs().max()) < 1e-8
+
+
+def test_pulsatile_mean_flow_equals_the_flow_of_the_mean_inflow(net):
+    t = np.arange(100) / 100
+    wave = 0.46 * (1 + 0.6 * np.sin(2 * np.pi * t) + 0.2 * np.cos(4 * np.pi * t))
+    beat = PicaBeat(q0=0.46, q_outlet=wave, path=(1, 37), names=("a", "b"), pressure=np.zeros((2, 100)),
+                    flow=np.zeros((2, 100)), status=0, beats=5, period=1.0)
+    q = sub_step_inflows(beat, 10)
+    assert float(q.mean()) == pytest.approx(0.46, rel=1e-14)
+    assert float(q.max() - q.min()) > 0.3  # the waveform is resolved
+    model, params, request = _driver(net, units="frozen")
+    state = model.init(params, request)
+    flow = state.micro.flow
+    radii = state.micro.radii
+    solve = lambda q0: flow.solve(radii, method="direct", q0=torch.tensor([q0], dtype=torch.float64)).flow  # noqa: E731 (sparse LU)
+    pulsatile = torch.stack([solve(float(qj) * 1e-6) for qj in q]).mean(0)
+    np.testing.assert_allclose(pulsatile.numpy(), solve(0.46e-6).numpy(), rtol=1e-11)
+
+
+def test_feedback_acts(net):
+    """After a doubling of the inflow, two-way units see the new pressure and shear stress and change their
+    radius; one-way units (default inputs) do not, so the flows differ where the radii do."""
+    runs = {}
+    for coupling in ("two-way", "one-way"):
+        model, params, request = _driver(net, units="vascular", coupling=coupling)
+        state = model.init(params, request)
+        state.q0, state.q_sub = state.q0 * 2, state.q_sub * 2
+        model.advance(state, 3.0)
+        runs[coupling] = model.observe(state, ["radius", "flow"])
+    r2, r1 = runs["two-way"]["radius"][0], runs["one-way"]["radius"][0]
+    seg = torch.as_tensor(net.radii_um)
+    assert float((r1 / seg - 1).abs().max()) < 1e-6  # one-way: no feedback, at rest
+    dilated = r2 > r1 * (1 + 1e-3)
+    assert bool(dilated.any()), (r2 / r1)
+    q2, q1 = runs["two-way"]["flow"][0].abs(), runs["one-way"]["flow"][0].abs()
+    # the segment that dilates most carries more flow with the feedback than without
+    k = int(torch.argmax(r2 / r1))
+    assert float(q2[k]) > float(q1[k])
+
+
+def test_seed_one_way_radii_equal_ngvu_cell(net):
+    """The authors' pipeline: seed units on their default inputs give bitwise the radii of ngvu cell --network."""
+    ds = ngvu.simulate("coupled", preset="seed", network=net, duration_s=0.1, record=["radius"],
+                       options=FAST | {"coupling": "one-way", "coupling_dt_s": 0.05, "oxygen_dt_s": 0.05, "trace_s": 0.0},
+                       compile=False)
+    cell = ngvu.simulate("unit", preset="seed", network=net, duration_s=0.1, record=["radius"], record_dt_ms=50.0,
+                         compile=False)
+    assert np.array_equal(ds.radius.values, cell.radius.values)
+
+
+def test_stimulus_specs(net):
+    s = parse_stimulus("segments=0,3;rate_hz=20;start_s=1;duration_s=2")
+    assert s.segments == (0, 3) and s.parameters()["stimulus.glu_period"] == 50.0
+    assert s.parameters()["stimulus.glu_stop"] == 3000.0
+    assert list(np.flatnonzero(s.activated(net))) == [0, 3]
+    mid = 0.5 * (net.nodes[net.edges[0, 0]] + net.nodes[net.edges[0, 1]]) * 1e6
+    sph = parse_stimulus(f"sphere={mid[0]},{mid[1]},{mid[2]},1;neuron=gaba;burst_n=3;burst_isi_ms=10")
+    assert sph.activated(net)[0] and sph.parameters()["stimulus.gaba_burst_n"] == 3.0
+    for bad, word in (("segments=0;sphere=1,2,3,4", "exactly one region"), ("rate_hz=20", "exactly one region"),
+                      ("segments=0;rate=20", "unknown key"), ("segments=0;neuron=ach", "glu, gaba"),
+                      ("segments=0;rate_hz=-1", "rate_hz"), ("segments=0.5", "integer"),
+                      ("segments=0;burst_n=5;burst_isi_ms=20;rate_hz=20", "does not fit"),
+                      ("sphere=1,2,3", "X,Y,Z,R"), ("segments=0;start_s=x", "not a number")):
+        with pytest.raises(ConfigError, match=word):
+            parse_stimulus(bad)
+    with pytest.raises(ConfigError, match="not in 0 .. 11"):
+        parse_stimulus("segments=12").activated(net)
+    with pytest.raises(ConfigError, match="no segment"):
+        parse_stimulus("sphere=1e4,1e4,1e4,1").activated(net)
+
+
+def test_bad_options_are_refused_before_work(net):
+    for options, word in (({"coupling": "both"}, "two-way, one-way"), ({"units": "half"}, "full, vascular"),
+                          ({"coupling_dt_s": 0.07}, "multiple of"), ({"control": True}, "needs a stimulus"),
+                          ({"pulsatile": True, "coupling_dt_s": 0.5}, "heart period"),
+                          ({"pulsatile": True, "substeps": 3}, "divide"), ({"noise": False, "units": "vascular"},
+                                                                          "options of the NGVU unit"),
+                          ({"substeps": 0}, "integer >= 1")):
+        with pytest.raises(ConfigError, match=word):
+            _driver(net, **options)
+    with pytest.raises(ConfigError, match="need units = full"):
+        model = get_model("coupled")
+        params = load_params(model.submodels, "paper")
+        model.request(params, member_ids=torch.arange(1), duration_s=1.0, network=net, record=("ca_astro",),
+                      options=FAST | {"units": "vascular"})
+
+
+def test_cli_store_figures_and_vtk(tmp_path):
+    out = tmp_path / "run.zarr"
+    rc = main(["run", "--units", "frozen", "--inflow", "fixed", "--grid", "8", "--duration", "2", "--members", "2",
+               "--out", str(out), "--plot", "--vtk", str(tmp_path / "vtk"), "--no-progress"])
+    assert rc == 0
+    ds = xr.open_zarr(out)
+    for name in ("radius", "flow", "wss", "p_transmural", "po2_vessel", "pressure_vessel", "po2_tissue_slice",
+                 "pressure_tissue_slice", "velocity_tissue_slice", "q0", "po2_tissue_mean", "status"):
+        assert "units" in ds[name].attrs, name
+    assert ds.radius.dims == ("member", "segment", "time")
+    assert ds.pressure_vessel.dims == ("member", "node", "time")
+    assert ds.po2_tissue_slice.dims == ("member", "time", "y", "x")
+    assert ds.y.attrs["units"] == "um"
+    assert json.loads(ds.attrs["coupled"])["inflow"].startswith("fixed")
+    np.testing.assert_allclose(ds.radius.isel(time=-1).values / ds.segment_radius.values, 1.0, atol=1e-6)
+    figs = sorted(p.name for p in (tmp_path / "run_figures").iterdir())
+    assert "slice_flow.png" in figs and "slice_po2.png" in figs  # frozen units: no unit figures
+    assert (tmp_path / "vtk" / "network.pvd").is_file() and (tmp_path / "vtk" / "tissue.pvd").is_file()
+    assert main(["run", "--units", "frozen", "--out", str(out), "--no-progress"]) == 2  # exists
+    assert main(["run", "--record", "nope", "--out", str(tmp_path / "x.zarr")]) == 2
+
+
+@pytest.mark.skipif(not LONG, reason="full NGVU units over 60 s (about 10 min of one core); run with NGVU_LONG=1 "
+                    "-k coupled_long")
+def test_coupled_long_baseline_consistency():
+    """Paper preset, no stimulus: every segment's time-mean radius over the first 60 s equals its network
+    radius within 2 % (the calibration of ngvu_torch.coupled), with the astrocytic fluctuations kept."""
+    ds = ngvu.simulate("coupled", duration_s=60.0, record=["radius"], options={"inflow": "fixed", "grid": 16},
+                       compile=True)
+    rel = ds.radius.isel(member=0).mean("time") / ds.segment_radius
+    assert float(abs(rel - 1).max()) < 0.02
+    assert float(ds.unit_radius.std()) > 0.01 * float(ds.unit_radius.mean())  # the fluctuations are kept
