@@ -29,6 +29,7 @@ from ngvu_torch.arterial import simulate
 from ngvu_torch.arterial.network import load_network
 from ngvu_torch.arterial.solver import ArterialModel
 from ngvu_torch.params import load_params
+from _timing import elapsed
 
 RESULTS = Path(__file__).resolve().parent / "results"
 BASELINE_S_PER_BEAT = 82.0  # authors' solver, CPU seconds per beat (one member)
@@ -55,11 +56,11 @@ def time_steps(batch, dtype, compiled, n_steps, cells_per_cm, n_beat):
     t0 = time.perf_counter()
     for j in range(20):  # warm-up (and compilation)
         s, _ = model.step(s, (j + 0.5) * dt[:, 0], dt)
-    warm = time.perf_counter() - t0
+    warm = elapsed(t0)
     t0 = time.perf_counter()
     for j in range(n_steps):
         s, _ = model.step(s, (j + 0.5) * dt[:, 0], dt)
-    per_step = (time.perf_counter() - t0) / n_steps
+    per_step = elapsed(t0) / n_steps
     assert bool(torch.isfinite(s.u).all())
     s_per_beat = per_step * n_beat
     return {"batch": batch, "dtype": str(dtype).replace("torch.", ""), "compiled": compiled,
@@ -115,7 +116,7 @@ def main():
             r = simulate(beats=20, tol=1e-3, cells_per_cm=args.cells_per_cm, dtype=dtype)
             acc[str(dtype)] = {"q0": float(r.q0_vessel37[0]), "beats": int(r.beats[0]),
                                "root_p_min": float(r.pressure[0, 0, 0].min()),
-                               "root_p_max": float(r.pressure[0, 0, 0].max()), "wall_s": time.perf_counter() - t0}
+                               "root_p_max": float(r.pressure[0, 0, 0].max()), "wall_s": elapsed(t0)}
             print(f"accuracy {dtype}: {acc[str(dtype)]}")
         out["accuracy"] = acc
     RESULTS.mkdir(exist_ok=True)

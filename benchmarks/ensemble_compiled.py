@@ -26,6 +26,7 @@ import torch
 import xarray as xr
 
 from ngvu_torch import __version__, load_spec, run_ensemble, simulate
+from _timing import elapsed
 
 QOIS = {"mean_radius": "mean", "peak_radius": "max", "time_to_peak": "time_of_max"}
 
@@ -44,14 +45,14 @@ def direct(batch: int, duration: float, dtype: str, v_beta: np.ndarray):
     ds = simulate("unit", members=batch, duration_s=duration, record=["radius", "ca_astro"], record_dt_ms=50.0,
                   inputs={"radius_um": 4.5}, seed=3, dtype=dtype, compile=True,
                   per_member={"astrocyte.v_beta": v_beta})
-    return time.perf_counter() - t0, ds
+    return elapsed(t0), ds
 
 
 def ensemble(batch: int, duration: float, dtype: str, out: Path):
     s = load_spec(spec(batch, duration, dtype, str(out)))
     t0 = time.perf_counter()
     summary = run_ensemble(s, overwrite=True, progress=False)
-    return time.perf_counter() - t0, summary
+    return elapsed(t0), summary
 
 
 def main() -> None:

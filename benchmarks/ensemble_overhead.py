@@ -25,6 +25,7 @@ import torch
 from ngvu_torch import __version__
 from ngvu_torch.ensemble.runner import run_ensemble
 from ngvu_torch.ensemble.spec import load_spec
+from _timing import elapsed
 
 # per model: record interval (ms), inputs, recorded variables, QoIs (name -> (kind, variable));
 # the unit records once per 50-ms exchange window, the synapse at the engine's default 10 ms
@@ -73,7 +74,7 @@ def main() -> None:
                              device=args.device, dtype=args.dtype)
             t0 = time.perf_counter()
             s = run_ensemble(spec, progress=False)
-            wall = time.perf_counter() - t0
+            wall = elapsed(t0)
             share = {k: 100 * v / wall for k, v in s.phases.items()}
             row = {"chunk_size": c, "members": spec.members, "wall_s": wall, "members_per_s": spec.members / wall,
                    "share_percent": share, "outside_model_percent": 100 - share["model"],

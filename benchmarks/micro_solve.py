@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse.linalg as spla
 import torch
+from _timing import elapsed
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -49,27 +50,27 @@ def measure(batch: int, grid_n: int, scipy_members: int, network: str | None, de
     flow.solve(radii[:1])  # warm-up
     t = time.perf_counter()
     sol = flow.solve(radii)
-    t_torch = time.perf_counter() - t
-    ox = OxygenTransport(flow, OxygenParams.from_params(ps))
+    t_torch = elapsed(t)
+    ox = OxygenTransport(flow, OxygenParams.from_params(ps, "seed"))  # the table below: seed O2
     ops = ox.operators(sol, radii)
     c = radii.new_zeros(batch, ox.n)
     t = time.perf_counter()
-    _, newton, krylov = ox.step(c, ops, radii, 0.1)
-    t_ox = time.perf_counter() - t
+    _, newton, krylov = ox.step(c, ops, 0.1)
+    t_ox = elapsed(t)
     rss_torch = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before any scipy factorisation
     k = min(scipy_members, batch)
     t = time.perf_counter()
     ref = flow.solve(radii[:k], method="direct")
-    t_scipy = (time.perf_counter() - t) / k
+    t_scipy = elapsed(t) / k
     err = float(((sol.flow[:k] - ref.flow).abs().max() / ref.flow.abs().max()))
     # scipy: the same number of Newton linear solves, sequentially, with the first Jacobian
-    jac, _ = ox.jacobian(c, ops, ox.time_terms(c, radii, 0.1))
+    jac, _ = ox.jacobian(c, ops, ox.time_terms(c, ops, 0.1))
     t = time.perf_counter()
     for m in range(k):
         a = jac.scipy(m).tocsc()
         for _ in range(newton):
             spla.splu(a, permc_spec="MMD_AT_PLUS_A").solve(np.ones(ox.n))
-    t_ox_scipy = (time.perf_counter() - t) / k
+    t_ox_scipy = elapsed(t) / k
     return {"batch": batch, "grid": grid_n, "device": device, "unknowns": flow.n, "nnz": flow.pattern.nnz,
             "pressure_torch_s": t_torch, "pressure_torch_per_member_s": t_torch / batch,
             "pressure_pcg_iterations": sol.iterations, "pressure_relative_residual": sol.relative_residual,

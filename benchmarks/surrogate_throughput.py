@@ -21,6 +21,7 @@ import torch
 from ngvu_torch import __version__, load_spec, run_ensemble
 from ngvu_torch.uq.evaluation import evaluate
 from ngvu_torch.uq.surrogate import Surrogate, TrainConfig
+from _timing import elapsed
 
 SPEC = Path(__file__).resolve().parents[1] / "ensembles" / "surrogate_unit.toml"
 TARGETS = ["mean_radius", "dilation", "std_radius"]
@@ -48,7 +49,7 @@ def main() -> None:
     spec = load_spec(doc)
     t0 = time.perf_counter()
     summary = run_ensemble(spec, progress=True)
-    sim_s = time.perf_counter() - t0
+    sim_s = elapsed(t0)
     sur, report = Surrogate.train(spec.out, TARGETS, config=TrainConfig(hidden=(32, 32), patience=60))
     results, _ = evaluate(sur, spec.out, "test")
     rng = np.random.default_rng(0)
@@ -57,7 +58,7 @@ def main() -> None:
     sur.predict(theta[:100])
     t1 = time.perf_counter()
     sur.predict(theta)
-    pred_s = time.perf_counter() - t1
+    pred_s = elapsed(t1)
     row = {"members": spec.members, "duration_s": spec.duration_s, "simulate_s": sim_s,
            "chunks_run": summary.chunks_run, "simulator_members_per_s": spec.members / sim_s if summary.chunks_run
            else None, "train_s": report["train_s"], "train_members": report["members"],

@@ -25,6 +25,7 @@ from ngvu_torch.cell.synapse import N_STREAMS, SCHEMA, SUBMODELS, Synapse, optio
 from ngvu_torch.integrate import rng, splitting
 from ngvu_torch.integrate.torchdiffeq_adapter import odeint_rows
 from ngvu_torch.params import load_params
+from _timing import elapsed
 
 IV, IC = SCHEMA.idx["glu_v"], SCHEMA.idx["glu_c"]
 
@@ -53,14 +54,14 @@ def engine(batch, dt, n_steps, compile_step):
     t_c = time.perf_counter()
     splitting.run(stepper, y, p, keys, n_steps=2, record_every=1, observe=lambda y, p: {}, lo=lo, hi=hi,
                   n_counts=4)
-    warm = time.perf_counter() - t_c
+    warm = elapsed(t_c)
     # accuracy from a run that records every step; throughput from the same steps as one interval
     y_end, _, rec, _ = splitting.run(stepper, y, p, keys, n_steps=n_steps, record_every=1,
                                      observe=lambda y, p: {"v": y[IV, :1]}, lo=lo, hi=hi, n_counts=4)
     t0 = time.perf_counter()
     splitting.run(stepper, y, p, keys, n_steps=n_steps, record_every=n_steps, observe=lambda y, p: {},
                   lo=lo, hi=hi, n_counts=4)
-    wall = time.perf_counter() - t0
+    wall = elapsed(t0)
     return batch * n_steps / wall, rec["v"][0].numpy(), float(y_end[IC, 0]), warm
 
 
@@ -70,7 +71,7 @@ def torchdiffeq_rk4(batch, dt, n_steps):
     t0 = time.perf_counter()
     with splitting.single_thread("cpu"):
         sol = odeint_rows(lambda tt, yy: syn.rhs(tt, yy, p), y, t, method="rk4", step_size=dt)
-    wall = time.perf_counter() - t0
+    wall = elapsed(t0)
     return batch * n_steps / wall, sol[1:, IV, 0].numpy(), float(sol[-1, IC, 0])
 
 
@@ -84,7 +85,7 @@ def scipy_loop(batch, t_end):
     for _ in range(batch):
         t0 = time.perf_counter()
         sol = solve_ivp(f, (0.0, t_end), y[:, 0].numpy(), method="RK45", rtol=1e-6, atol=1e-8, max_step=0.05)
-        wall += time.perf_counter() - t0
+        wall += elapsed(t0)
         n_eval += sol.t.size - 1
     return n_eval / wall, sol, float(sol.y[IC, -1])
 

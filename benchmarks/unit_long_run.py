@@ -25,6 +25,7 @@ from ngvu_torch import simulate
 from ngvu_torch.cell.unit import VARIABLES
 from ngvu_torch.commands.cell import plot
 from ngvu_torch.integrate import status as st
+from _timing import elapsed
 
 
 def main():
@@ -39,7 +40,7 @@ def main():
     t0 = time.perf_counter()
     ds = simulate("unit", preset=args.preset, n_units=args.units, duration_s=args.duration, record_dt_ms=1000.0,
                   seed=args.seed, inputs={"radius_um": radii}, compile=True, progress=True)
-    wall = time.perf_counter() - t0
+    wall = elapsed(t0)
     status = [st.NAMES[int(c)] for c in ds.status.values]
     print(f"{args.preset}: {args.units} units x {args.duration:g} s in {wall:.0f} s wall "
           f"({args.units * args.duration / wall:.3g} unit-s/s); member status: {', '.join(status)}")

@@ -37,6 +37,7 @@ from ngvu_torch.integrate import splitting
 from ngvu_torch.integrate.torchdiffeq_adapter import odeint_rows
 from ngvu_torch.models import RunRequest
 from ngvu_torch.params import load_params
+from _timing import checked, elapsed
 
 AUTHORS_WALL_PER_SIM_S = 295.0  # s of wall time per simulated second per vessel (Octave, one core)
 RADIUS_UM = 4.0
@@ -44,22 +45,34 @@ I_CA, I_GLU = syn_mod.SCHEMA.idx["astro_ca"], syn_mod.SCHEMA.idx["glu_cleft"]
 
 
 def engine(batch, windows, compile_step, preset, **options):
-    """Wall time of ``windows`` exchange windows, as the difference of runs of ``2 windows`` and ``windows``
-    after a warm-up run that compiles (so the setup, e.g. the paper's resting-state calibration, drops
-    out), and the state after ``windows``."""
+    """Wall time of ``windows`` exchange windows from t = 0, the set-up time of that run, the warm-up time and
+    the radius (um) and astrocytic Ca (uM) after them.
+
+    A warm-up state advances one window first (it compiles; the compiled step is shared by every state of the
+    configuration); then a fresh state is built (the set-up, e.g. the paper's resting-state calibration, timed
+    on its own) and only its ``windows`` windows are timed. No time is a difference of two runs."""
     ps = load_params(SUBMODELS, preset)
+    model = UnitModel()
 
-    def go(n):
-        req = RunRequest(member_ids=torch.arange(1), n_units=batch, duration_s=SLOW_DT_MS * 1e-3 * n,
-                         record=("radius", "ca_astro"), record_dt_ms=SLOW_DT_MS * n, inputs={"radius_um": RADIUS_UM})
+    def fresh():
+        req = RunRequest(member_ids=torch.arange(1), n_units=batch, duration_s=SLOW_DT_MS * 1e-3 * windows,
+                         record=("radius", "ca_astro"), record_dt_ms=SLOW_DT_MS, compile=compile_step,
+                         options=model.parse_options(options))
+        req.inputs = model.check_inputs({"radius_um": RADIUS_UM}, req.members, batch)
+        return model.init(ps, req)
+
+    with splitting.single_thread("cpu"):
         t0 = time.perf_counter()
-        r = UnitModel().run(ps, req, compile=compile_step, **options)
-        return time.perf_counter() - t0, r
-
-    warm, _ = go(windows)
-    once, r = go(windows)
-    twice, _ = go(2 * windows)
-    return twice - once, warm, float(r.variables["radius"][0, 0, -1]), float(r.variables["ca_astro"][0, 0, -1])
+        model.advance(fresh(), SLOW_DT_MS * 1e-3)
+        warm = elapsed(t0, f"warm-up (batch {batch})")
+        t0 = time.perf_counter()
+        state = fresh()
+        setup = elapsed(t0, f"set-up (batch {batch})")
+        t0 = time.perf_counter()
+        model.advance(state, SLOW_DT_MS * 1e-3 * windows)
+        wall = elapsed(t0, f"{windows} windows at batch {batch}")
+    obs = model.observe(state, ("radius", "ca_astro"))
+    return wall, setup, warm, float(obs["radius"][0, 0]), float(obs["ca_astro"][0, 0])
 
 
 class Deterministic:
@@ -100,8 +113,7 @@ def scipy_loop(batch, windows, rtol_syn=1e-6, rtol_vas=1e-6):
             sol = solve_ivp(lambda t, z: m.vas.rhs(torch.from_numpy(z)[:, None], m.pv[:, :1], u)[:, 0].numpy(),
                             (0.0, SLOW_DT_MS * 1e-3), yv, method="Radau", rtol=rtol_vas, atol=1e-12)
             yv = sol.y[:, -1].copy()
-    wall = time.perf_counter() - t0
-    return wall, float(yv[vas_mod.SCHEMA.idx["radius"]]), float(x[I_CA]) * 1e-3
+    return elapsed(t0, "scipy loop"), float(yv[vas_mod.SCHEMA.idx["radius"]]), float(x[I_CA]) * 1e-3
 
 
 def torchdiffeq_rk4(batch, windows, dt):
@@ -118,8 +130,7 @@ def torchdiffeq_rk4(batch, windows, dt):
             t = w * SLOW_DT_MS + torch.arange(n + 1, dtype=torch.float64) * dt
             x = odeint_rows(m.rhs_aug, x, t, method="rk4", step_size=dt)[-1]
             yv = m.vas.step(yv, m.pv, m.vascular_inputs(x[-2:]), SLOW_DT_MS * 1e-3)
-    wall = time.perf_counter() - t0
-    return wall, float(yv[vas_mod.SCHEMA.idx["radius"], 0]), float(x[I_CA, 0]) * 1e-3
+    return elapsed(t0, "torchdiffeq rk4"), float(yv[vas_mod.SCHEMA.idx["radius"], 0]), float(x[I_CA, 0]) * 1e-3
 
 
 def main():
@@ -136,16 +147,17 @@ def main():
     rows = []
     print(f"throughput ({args.preset}, stochastic, compiled, {args.windows} windows of {SLOW_DT_MS:g} ms)")
     for b in args.batches:
-        wall, warm, _, _ = engine(b, args.windows, True, args.preset)
+        wall, setup, warm, _, _ = engine(b, args.windows, True, args.preset)
         sim_s = SLOW_DT_MS * 1e-3 * args.windows
-        r = {"table": "throughput", "batch": b, "preset": args.preset, "wall_s": wall, "warmup_s": warm,
+        r = {"table": "throughput", "batch": b, "preset": args.preset, "wall_s": wall, "setup_s": setup,
+             "warmup_s": warm,
              "unit_steps_per_s": b * sim_s * 1e3 / dt / wall, "unit_sim_s_per_wall_s": b * sim_s / wall}
         r["projected_50_units_60_s_wall_s"] = 60.0 * 50 / r["unit_sim_s_per_wall_s"]
         r["speedup_vs_authors"] = AUTHORS_WALL_PER_SIM_S * r["unit_sim_s_per_wall_s"]
         rows.append(r)
         print(f"{b:>6} {r['unit_steps_per_s']:>10.3e} unit-steps/s {r['unit_sim_s_per_wall_s']:>9.3e} unit-s/s  "
               f"50 units x 60 s: {r['projected_50_units_60_s_wall_s']:>7.0f} s wall  "
-              f"x{r['speedup_vs_authors']:.0f} vs authors  (warm-up {warm:.0f} s)", flush=True)
+              f"x{r['speedup_vs_authors']:.0f} vs authors  (set-up {setup:.1f} s, warm-up {warm:.0f} s)", flush=True)
 
     nw = args.baseline_windows
     sim_s = SLOW_DT_MS * 1e-3 * nw
@@ -161,7 +173,7 @@ def main():
             cases.append(("scipy loop", lambda: scipy_loop(b, nw)))
         for name, fn in cases:
             out = fn()
-            wall, radius, ca = out[0], out[-2], out[-1]
+            wall, radius, ca = checked(out[0], f"{name} at batch {b}"), out[-2], out[-1]
             r = {"table": "baselines", "batch": b, "method": name, "wall_s": wall,
                  "unit_sim_s_per_wall_s": b * sim_s / wall, "rel_err_radius": abs(radius - r_ref) / r_ref,
                  "rel_err_ca_astro": abs(ca - ca_ref) / ca_ref}

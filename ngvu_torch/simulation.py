@@ -64,10 +64,14 @@ def run(driver, params, request: RunRequest) -> RunResult:
     dt_rec_s = round(request.record_dt_ms / grain) * grain * 1e-3
     state = driver.init(params, request)
     rec: dict[str, torch.Tensor] = {}
-    with single_thread(request.device), tqdm(total=n_rec, desc=f"{driver.name} ({params.preset})", unit="record",
+    with single_thread(request.device), tqdm(total=n_rec, desc=f"{driver.name} ({params.preset})", unit=getattr(driver, "record_unit", "record"),
                                              disable=not request.progress, mininterval=0.5, leave=False) as bar:
         for r in range(n_rec):
+            if r == 0 and request.compile:  # the first interval traces and compiles (or loads the cache)
+                bar.set_postfix_str("compiling (first interval)")
             state = driver.advance(state, dt_rec_s)
+            if r == 0 and request.compile:
+                bar.set_postfix_str("", refresh=False)
             for name, v in driver.observe(state, request.record).items():
                 if name not in rec:
                     rec[name] = torch.empty(*v.shape, n_rec, dtype=v.dtype, device=v.device)
@@ -92,7 +96,7 @@ def resolve_compile(value, driver, params, request: RunRequest) -> bool:
 def simulate(model: str, *, preset: str = "paper", members=1, n_units: int | None = None, network=None,
              duration_s: float, record=None, record_dt_ms: float | None = None, overrides=None, per_member=None,
              per_unit=None, inputs=None, seed: int = 0, dtype="float64", device: str = "cpu", compile="auto",
-             progress: bool = False, options=None, dt_ms: float | None = None):
+             progress: bool = False, options=None, dt_ms: float | None = None, workers=1):
     """Run ``model`` and return an :class:`xarray.Dataset` (coords ``member``, the model's axis, ``time``).
 
     ``members``: a count (ids 0 .. M-1) or the global member ids (their random streams);
@@ -102,7 +106,8 @@ def simulate(model: str, *, preset: str = "paper", members=1, n_units: int | Non
     (default the model's); ``overrides``: ``{"astrocyte.v_beta": 0.3}``; ``per_member``/``per_unit``:
     parameter values ``[members]``/``[members, n_units]``; ``inputs``: model inputs (scalar,
     ``[n_units]`` or ``[members, n_units]``); ``options``: model options (e.g. ``{"noise": False}``);
-    ``compile``: ``"auto"`` (the CLI's rule), True or False. Bad input raises
+    ``compile``: ``"auto"`` (the CLI's rule), True or False; ``workers``: processes the members are split
+    across, or ``"auto"`` (every core where it pays; :mod:`ngvu_torch.workers`; the same results bitwise). Bad input raises
     :class:`~ngvu_torch.errors.ConfigError` before any work.
     """
     from .outputs import run_dataset
@@ -121,7 +126,12 @@ def simulate(model: str, *, preset: str = "paper", members=1, n_units: int | Non
                              inputs=inputs or {}, seed=seed, dtype=torch_dtype, device=device, progress=progress,
                              options=options or {}, dt_ms=dt_ms)
     request.compile = resolve_compile(compile, driver, params, request)
-    result = run(driver, params, request)
+    if workers == 1:
+        result = run(driver, params, request)
+    else:
+        from .workers import resolve_workers, run_split
+
+        result = run_split(driver, params, request, resolve_workers(workers, driver, params, request))
     return run_dataset(driver, params, request, result)
 
 

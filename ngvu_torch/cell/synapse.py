@@ -24,6 +24,7 @@ from typing import get_type_hints
 
 import torch
 
+from ..compile_cache import StepCost, pays
 from ..errors import ConfigError
 from ..integrate import rng, splitting, status
 from ..integrate.gates import exp_step
@@ -171,6 +172,16 @@ def _transmitter(P, tr: str) -> dict:
 
 
 _STEPPERS: dict = {}  # (options, dt, parameter names, compile) -> Stepper
+
+# The costs behind compile="auto" (:meth:`SynapseModel.auto_compile`), per synapse step at a padded batch width,
+# one free core of the project's 2-core CPU, float64, paper preset (benchmarks/compile_cost.py; eager measured
+# at 64 and 1024 columns under load 7 and scaled by 3.7 to the unloaded 64-column step, 5.0 ms = the 253 s of
+# a 1-s `ngvu cell` run in issue 15; compiled: an upper fit of docs/unit.md's 60 us at 64, 0.93 ms at 1024
+# and 29 ms at 16384 columns; compile: a cold compile of the interval loop, +71 s on the first interval under
+# load 6.4; the unit's 60 + 40 s match the cold `ngvu cell --duration 3` of 124 s at load 2, of which 14 s step).
+EAGER_STEP = StepCost(fixed=4.8e-3, per_column=2.8e-6)  # ~400 small ops, Python dispatch-bound
+COMPILED_STEP = StepCost(fixed=4e-5, per_column=1.5e-6)  # one C++ while_loop per interval
+COMPILE_S = 60.0  # s: trace, lowering and C++ build of the interval loop, cold cache
 
 
 class Synapse:
@@ -376,6 +387,10 @@ VARIABLES = {
     "ca_er_gaba": ("uM", "GABA bouton ER Ca"),
     "glu_cleft": ("mM", "cleft glutamate"),
     "gaba_cleft": ("mM", "cleft GABA"),
+    "glu_stored": ("1", "Glu bouton releasable vesicle resources R (stored)"),
+    "glu_free": ("1", "Glu bouton effective vesicle resources E (free, being released)"),
+    "gaba_stored": ("1", "GABA bouton releasable vesicle resources R (stored)"),
+    "gaba_free": ("1", "GABA bouton effective vesicle resources E (free, being released)"),
     "epsc": ("nA", "excitatory post-synaptic current I_AMPA + I_NMDA"),
     "ipsc": ("nA", "inhibitory post-synaptic current I_GABAa + I_GABAb"),
     "psp": ("mV", "post-synaptic (spine) membrane potential"),
@@ -393,6 +408,8 @@ _ROWS = {"v_pre_glu": ("glu_v", 1.0), "v_pre_gaba": ("gaba_v", 1.0), "ca_bouton_
          "ca_bouton_gaba": ("gaba_c", 1e-3), "ip3_bouton_glu": ("glu_ip3", 1e-3),
          "ip3_bouton_gaba": ("gaba_ip3", 1e-3), "ca_er_glu": ("glu_cer", 1e-3), "ca_er_gaba": ("gaba_cer", 1e-3),
          "glu_cleft": ("glu_cleft", 1.0), "gaba_cleft": ("gaba_cleft", 1.0), "psp": ("post_v", 1.0),
+         "glu_stored": ("glu_R", 1.0), "glu_free": ("glu_E", 1.0), "gaba_stored": ("gaba_R", 1.0),
+         "gaba_free": ("gaba_E", 1.0),
          "ca_astro": ("astro_ca", 1e-3), "ip3_astro": ("astro_ip3", 1e-3), "h_astro": ("astro_h", 1.0)}
 
 
@@ -484,9 +501,17 @@ class SynapseModel(DriverBase):
     def grain_ms(self, params, request) -> float:
         return self.dt_ms(params, request)
 
+    def run_costs(self, params, request) -> tuple[float, float, float]:
+        """Expected seconds of the run ``(eager, compiled, compile)`` from the measured :data:`EAGER_STEP`,
+        :data:`COMPILED_STEP` and :data:`COMPILE_S` (one free core, float64)."""
+        n = request.duration_s * 1e3 / self.dt_ms(params, request)
+        batch = request.members * request.n_units
+        return n * EAGER_STEP(batch), n * COMPILED_STEP(batch), COMPILE_S
+
     def auto_compile(self, params, request) -> bool:
-        """Compile runs of more than 1e5 synapse steps (the compile costs about a minute cold)."""
-        return request.duration_s * 1e3 / self.dt_ms(params, request) > 100_000
+        """Compile when it pays (:func:`ngvu_torch.compile_cache.pays` of :meth:`run_costs`): from about
+        2e4 steps (0.4 s of ``paper``) at small batches; a cold compile costs about :data:`COMPILE_S`."""
+        return pays(*self.run_costs(params, request))
 
     def init(self, params, request) -> SynapseState:
         syn = self.build(params, **request.options)

@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
+from ..compile_cache import StepCost, pays
 from ..errors import ConfigError
 from ..integrate import status as st
 from ..models import DriverBase, Observable
@@ -39,6 +40,13 @@ NETWORK_INPUTS = {"p_transmural": Observable("Pa", "transmural pressure"),
                   "wss": Observable("Pa", "wall shear stress")}
 INPUTS = {"radius_um": Observable("um", "initial (segment) radius")} | NETWORK_INPUTS
 PROTOCOLS = {"dormanns2015": 2015, "dormanns2016": 2016}  # vascular-only preset -> Dormanns protocol year
+# compile="auto" costs of one vascular window (ROS2 with its adaptive substeps) at a padded batch width, and the
+# cold compile of its right-hand side (two graphs), measured like the synapse's (synapse.EAGER_STEP) with
+# benchmarks/compile_cost.py: eager 240 ms at 64 and 2.3 s at 1024 columns, compiled 4.8 ms at 64, first window
+# +36 s (cold), all under load 6-7, scaled by 3.7 to one free core
+VASCULAR_EAGER = StepCost(fixed=0.035, per_column=5.6e-4)
+VASCULAR_COMPILED = StepCost(fixed=0.001, per_column=3e-5)
+VASCULAR_COMPILE_S = 40.0
 
 
 @dataclass
@@ -151,8 +159,19 @@ class UnitModel(_CellDriver):
     def dt_ms(self, params, request) -> float:
         return self.synapse.dt_ms(params, self._synapse_request(request))
 
+    def run_costs(self, params, request) -> tuple[float, float, float]:
+        """Expected seconds ``(eager, compiled, compile)``: the synapse's (:meth:`SynapseModel.run_costs`) plus one
+        vascular window per :data:`SLOW_DT_MS` (:data:`VASCULAR_EAGER`, :data:`VASCULAR_COMPILED`) and the
+        compile of the vascular right-hand side (:data:`VASCULAR_COMPILE_S`)."""
+        eager, compiled, compile_s = self.synapse.run_costs(params, self._synapse_request(request))
+        windows, batch = request.duration_s / SLOW_DT_S, request.members * request.n_units
+        return (eager + windows * VASCULAR_EAGER(batch), compiled + windows * VASCULAR_COMPILED(batch),
+                compile_s + VASCULAR_COMPILE_S)
+
     def auto_compile(self, params, request) -> bool:
-        return self.synapse.auto_compile(params, self._synapse_request(request))
+        """Compile when it pays (:func:`ngvu_torch.compile_cache.pays` of :meth:`run_costs`): the default 1-s
+        ``ngvu cell`` compiles, a 0.05-s run steps eagerly."""
+        return pays(*self.run_costs(params, request))
 
     def resolved_options(self, params, request) -> dict:
         cv = request.options.get("compile_vascular")
@@ -184,11 +203,17 @@ class UnitModel(_CellDriver):
         return state
 
     def synapse_window(self, state: UnitState) -> dict[str, torch.Tensor]:
-        """Advance the synapse by one exchange window; its outputs to the vascular block ``[batch]``:
-        astrocytic Ca (uM) and cleft Glu (mM), window means (paper) or end values (seed)."""
+        """Advance the synapse by one exchange window; its outputs to the vascular block (:meth:`window_inputs`)."""
         s = self.synapse.advance(state.synapse, SLOW_DT_S)
-        state.synapse, batch = s, s.batch
-        state.vascular.code = st.merge(state.vascular.code, s.code[:batch])
+        state.synapse = s
+        state.vascular.code = st.merge(state.vascular.code, s.code[: s.batch])
+        return self.window_inputs(s)
+
+    @staticmethod
+    def window_inputs(s: syn_mod.SynapseState) -> dict[str, torch.Tensor]:
+        """The synapse's outputs over the window just taken ``[batch]``: astrocytic Ca (uM) and cleft Glu (mM),
+        window means (paper, from the window sums) or end values (seed)."""
+        batch = s.batch
         if s.syn.options.authors_code:  # authors: values at the window end
             idx = syn_mod.SCHEMA.idx
             ca, glu = s.y[idx["astro_ca"], :batch], s.y[idx["glu_cleft"], :batch]

@@ -35,6 +35,7 @@ import math
 
 import torch
 
+from ..compile_cache import CompileOrEager
 from ..errors import ConfigError
 from ..integrate import status as st
 from ..integrate.implicit import jacobian, ros2_adaptive
@@ -133,7 +134,7 @@ class Vascular:
             def rhs(y, p, inputs):  # the parameter rows by name without the (host-side) cache
                 return self.rhs(y, p, inputs, q=dict(zip(self._short, p)))
 
-            _COMPILED_RHS[key] = torch.compile(rhs, dynamic=False)
+            _COMPILED_RHS[key] = CompileOrEager(rhs, dynamic=False)  # eager where compiling fails
         self._rhs = _COMPILED_RHS[key]
 
     # ------------------------------------------------------------------ parameters

@@ -1,7 +1,8 @@
 """``ngvu cell``: the full 0D NGVU unit (synapse + vascular block) -> vessel radius R(t), zarr.
 
 Presets ``paper``/``seed`` run the model ``unit``; ``dormanns2015``/``dormanns2016`` run the model
-``vascular`` (the vascular block alone under the Dormanns protocols).
+``vascular`` (the vascular block alone under the Dormanns protocols). ``--members M`` runs M stochastic
+members of ``--units`` units each, split across ``--workers`` processes (:mod:`ngvu_torch.workers`).
 """
 
 from __future__ import annotations
@@ -10,11 +11,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import ConfigError, check_range
 from ..integrate import status as st
 from ..micro.network import read_network
 from ..outputs import write_dataset
-from .synapse import add_common, check_common, command_config, simulate_args, summary_line
+from ..workers import check_workers
+from .synapse import MAX_UNITS, add_common, check_common, command_config, simulate_args, summary_line
 
 HELP = "full 0D NGVU unit (synapse, astrocyte, SMC/EC, NO, wall) -> radius R(t), zarr (member, unit, time)"
 PRESET_MODELS = {"paper": "unit", "seed": "unit", "dormanns2015": "vascular", "dormanns2016": "vascular"}
@@ -31,6 +33,11 @@ def add_arguments(p) -> None:
                      f"(0, {RADIUS_MAX_UM:g}] (default 4.5)")
     src.add_argument("--network", metavar="PATH",
                      help="Secomb network.dat or DGF file: one unit per segment, radius from the file")
+    p.add_argument("--members", type=int, default=1,
+                   help=f"stochastic members (global ids 0 .. M-1, each --units units), 1 ... {MAX_UNITS:.0e} "
+                        "members x units (default 1)")
+    p.add_argument("--workers", type=int, help="processes the members are split across, 1 ... the cores (default: "
+                   "every core, at most one per member, where the run is long enough to pay for starting them)")
     p.add_argument("--plot", action="store_true", help="PNGs of the radius and Ca traces next to the store")
 
 
@@ -67,6 +74,10 @@ def plot(ds, out: Path, radii_um, title: str) -> list[Path]:
 
 def run(args) -> int:
     check_common(args, tuple(PRESET_MODELS))
+    check_range("--members", args.members, 1, MAX_UNITS)
+    if args.members * args.units > MAX_UNITS:
+        raise ConfigError(f"--members {args.members} x --units {args.units}: more than {MAX_UNITS:.0e} units in all")
+    workers = "auto" if args.workers is None else check_workers(args.workers)
     if args.network:
         net = read_network(args.network)
         layout, radii = {"network": net}, net.radii_um
@@ -75,7 +86,7 @@ def run(args) -> int:
         if not 0 < r <= RADIUS_MAX_UM:
             raise ConfigError(f"--radius-um {r!r}: must be > 0 um and <= {RADIUS_MAX_UM:g} um (capillary to arteriole)")
         layout, radii = {"n_units": args.units, "inputs": {"radius_um": r}}, [r]
-    ds = simulate_args(PRESET_MODELS[args.preset], args, **layout)
+    ds = simulate_args(PRESET_MODELS[args.preset], args, members=args.members, workers=workers, **layout)
     out = write_dataset(ds, args.out, command_config("cell", args), overwrite=args.overwrite)
     msg = summary_line(out, ds, args)
     if args.plot:

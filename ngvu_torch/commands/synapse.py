@@ -27,7 +27,8 @@ def add_common(p, presets, duration: float, record_dt_ms: float) -> None:
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="parameter override by dotted name, e.g. astrocyte.v_beta=0.3 (repeatable)")
     p.add_argument("--compile", choices=("auto", "yes", "no"), default="auto",
-                   help="torch.compile the step (auto: for runs of more than 1e5 synapse steps)")
+                   help="torch.compile the step (auto: where the expected eager time exceeds the compile time, "
+                        "e.g. the unit from about 0.5 s; a persistent compile cache speeds up later runs)")
     add_out(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

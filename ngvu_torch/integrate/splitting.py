@@ -14,6 +14,8 @@ import torch
 from torch._higher_order_ops import while_loop
 from tqdm.auto import tqdm
 
+from ..compile_cache import CompileOrEager
+
 PAD = 64  # batch padding: every column runs through the same vectorised kernel path
 
 
@@ -55,13 +57,14 @@ class Stepper:
 
     Eager: a Python loop. Compiled: the interval is one ``torch.compile``-d ``while_loop`` with the C++
     wrapper, so a step costs no Python dispatch, guard check or per-step tensor creation (static
-    shapes; one compile per batch size, about a minute cold and seconds from the inductor cache).
+    shapes; one compile per batch size, about a minute cold, less from the persistent cache of
+    :mod:`ngvu_torch.compile_cache`). Where compiling fails the interval runs eagerly, with one warning.
     """
 
     def __init__(self, step, dt: float, compile: bool = False, sums: tuple[str, ...] = ()):
         self.step, self.dt, self.sums = step, dt, tuple(sums)
-        self.advance = (torch.compile(self._interval, dynamic=False, fullgraph=True,
-                                      options={"cpp_wrapper": True}) if compile else self._loop)
+        self.advance = (CompileOrEager(self._interval, self._loop, dynamic=False, fullgraph=True,
+                                       options={"cpp_wrapper": True}) if compile else self._loop)
 
     def _body(self, p, keys, lo, hi):
         def body(y, code, acc, k):

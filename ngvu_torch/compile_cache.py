@@ -1,0 +1,123 @@
+"""Compiling the hot loops: a persistent compile cache, the "compile when it pays" rule, and the fallback
+to eager stepping where compiling fails.
+
+**Cache.** Before the first compile the package points torch inductor at a directory in the user's cache,
+``pooch.os_cache("ngvu-torch")/inductor`` (``~/.cache/ngvu-torch/inductor`` on Linux; under
+``$NGVU_CACHE_DIR/inductor`` where that is set), unless the user set ``TORCHINDUCTOR_CACHE_DIR`` (torch's
+default is a folder in ``/tmp``, lost at reboot). Inductor keeps its FX graph cache, the compiled C++
+kernels and wrappers, and the autotune results there. The synapse interval is one ``while_loop``, a
+higher-order op that inductor does not cache by default; :func:`enable` marks it cacheable for this torch
+version (its body and condition graphs are part of the cache key: the pickled graph module carries their
+code), so a second process on the same machine skips lowering and C++ compilation and pays only the
+tracing (measurements in docs/unit.md, "Performance").
+
+**When it pays.** :func:`pays` is the rule of ``compile="auto"``: compile when the expected eager time
+exceeds the expected compile time plus the expected compiled time. The drivers give the costs from
+constants measured on the project's CPU (``benchmarks/compile_cost.py``; the cold compile time, so the
+choice is the same on every machine and every run of a request: eager and compiled steps may differ in
+the last bits).
+
+**Fallback.** :class:`CompileOrEager` runs the compiled function and, where compiling fails (no C++
+compiler, an inductor error), warns once per process (:class:`CompileFallbackWarning`, naming the reason)
+and runs the eager function instead, from the same inputs: the results are those of ``compile=False``.
+After a failure nothing else is compiled in the process.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+ENV = "TORCHINDUCTOR_CACHE_DIR"
+_failed: str | None = None  # why compiling failed in this process; then every compiled function runs eagerly
+
+
+class CompileFallbackWarning(RuntimeWarning):
+    """Compiling failed; the run goes on eagerly with the results of ``compile=False``."""
+
+
+def cache_dir() -> Path:
+    """The persistent inductor cache: ``$TORCHINDUCTOR_CACHE_DIR`` where set, else the user's ngvu-torch cache
+    (:func:`ngvu_torch.data.user_cache_dir`) ``/inductor``."""
+    if os.environ.get(ENV):
+        return Path(os.environ[ENV])
+    from .data import user_cache_dir
+
+    return user_cache_dir("inductor")
+
+
+def enable() -> Path | None:
+    """Point inductor at :func:`cache_dir` (unless ``TORCHINDUCTOR_CACHE_DIR`` is set) and let it cache the
+    ``while_loop`` graphs of the stepper; returns the directory (None where the user cache cannot be created:
+    then torch's default stays). Call before the first compile."""
+    from .errors import ConfigError
+
+    try:
+        path = cache_dir()
+    except ConfigError:
+        path = None
+    else:
+        os.environ.setdefault(ENV, str(path))
+    import torch._inductor.config as inductor_config
+
+    inductor_config.unsafe_marked_cacheable_functions.setdefault("torch.ops.higher_order.while_loop",
+                                                                 torch.__version__)
+    return path
+
+
+@dataclass(frozen=True)
+class StepCost:
+    """Measured wall time of one step (or window) at a padded batch ``width``: ``fixed + per_column * width`` s."""
+
+    fixed: float
+    per_column: float
+
+    def __call__(self, batch: int) -> float:
+        """The cost at ``batch`` columns, padded to a multiple of 64 like the stepper pads them."""
+        width = -(-batch // 64) * 64
+        return self.fixed + self.per_column * width
+
+
+def pays(eager_s: float, compiled_s: float, compile_s: float) -> bool:
+    """``compile="auto"``: compile when the expected eager time exceeds the compile time plus the compiled run
+    time, ``eager_s > compile_s + compiled_s`` (all in s)."""
+    return eager_s > compile_s + compiled_s
+
+
+class CompileOrEager:
+    """``torch.compile(fn, **options)`` that runs ``eager`` (default ``fn``) where compiling fails.
+
+    The first failure in the process warns once (:class:`CompileFallbackWarning`, with the reason) and switches
+    every :class:`CompileOrEager` of the process to its eager function, so nothing is compiled again."""
+
+    def __init__(self, fn, eager=None, **options):
+        enable()
+        self.eager = eager or fn
+        self.compiled = torch.compile(fn, **options)
+
+    def __call__(self, *args):
+        global _failed
+        if _failed is None:
+            try:
+                return self.compiled(*args)
+            except Exception as e:  # noqa: BLE001 - any compiler failure; a real error recurs in the eager call
+                _failed = _reason(e)
+                warnings.warn(f"torch.compile failed ({_failed}); running eagerly instead (the results of "
+                              "compile=False, slower)", CompileFallbackWarning, stacklevel=2)
+        return self.eager(*args)
+
+
+def _reason(e: Exception) -> str:
+    """``Type: first line`` of the root error (inductor wraps it in ``BackendCompilerFailed``)."""
+    root = getattr(e, "inner_exception", None) or e.__cause__ or e
+    lines = [ln.strip() for ln in str(root).splitlines() if ln.strip()]
+    return f"{type(root).__name__}: {lines[0] if lines else '-'}"[:300]
+
+
+def failed() -> str | None:
+    """The reason compiling failed in this process, or None."""
+    return _failed

@@ -1,0 +1,116 @@
+"""Every core: a run's members split across worker processes (``--workers`` of ``ngvu cell``; the ensemble
+runner uses its dask path, :mod:`ngvu_torch.ensemble.distributed`).
+
+The members of a request are cut into contiguous parts, one per worker; each part is a request of its own
+(its global member ids, its rows of the per-member and per-unit parameters and inputs) that a spawned
+process records with :func:`ngvu_torch.simulation.run`, padded to 64 columns and stepping on one thread
+like any run, and the parts are joined along ``member``. Random numbers depend on (seed, global member id,
+unit, step, stream) only, so the joined result equals the one-process run bitwise (same device and dtype,
+same compile choice, which the caller resolves once for the whole run).
+
+Default (:func:`default_workers`): every core this process may use, at most one worker per member, and one
+process where the run is too short for the start of a worker (importing torch, building the state:
+:data:`WORKER_START_S`) to pay.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+
+import torch
+
+from .errors import ConfigError
+from .models import RunResult
+
+# start of one spawned worker (import torch and ngvu_torch, build the state), measured on the project's
+# 2-core CPU under load (load average ~2): 6-9 s; spreading pays only for runs expected to take longer
+WORKER_START_S = 10.0
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its affinity where the OS tells it, else ``os.cpu_count()``)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def check_workers(value, what: str = "--workers") -> int:
+    """A requested number of workers: an integer in [1, cores]."""
+    cores = available_cores()
+    if not (isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= cores):
+        raise ConfigError(f"{what} {value!r}: allowed an integer from 1 to {cores} (the cores this process may use)")
+    return value
+
+
+def default_workers(parts: int, expected_s: float | None) -> int:
+    """Every core, at most ``parts`` (members or chunks); 1 where ``expected_s`` (the expected one-process run
+    time, s; None: unknown) is below :data:`WORKER_START_S`."""
+    if expected_s is None or expected_s < WORKER_START_S:
+        return 1
+    return max(1, min(available_cores(), parts))
+
+
+def split(n: int, parts: int) -> list[slice]:
+    """``parts`` contiguous slices of ``range(n)``, sizes differing by at most one (the larger first)."""
+    q, r = divmod(n, parts)
+    bounds = [0]
+    for i in range(parts):
+        bounds.append(bounds[-1] + q + (i < r))
+    return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def part_request(request, sl: slice, progress: bool):
+    """The request of members ``sl`` of ``request``: their ids and their rows of every per-member table."""
+    def rows(table):
+        return {k: v[sl] for k, v in table.items()}
+
+    return replace(request, member_ids=request.member_ids[sl], per_member=rows(request.per_member),
+                   per_unit=rows(request.per_unit), inputs=rows(request.inputs), progress=progress)
+
+
+def _run_part(model: str, params, request) -> RunResult:
+    from .models import get_model
+    from .simulation import run
+
+    torch.set_num_threads(1)
+    return run(get_model(model), params, request)
+
+
+def run_split(driver, params, request, workers: int) -> RunResult:
+    """:func:`ngvu_torch.simulation.run` of ``request`` with its members split over ``workers`` spawned processes
+    (the progress bar is the first part's); the parts' records joined along ``member``."""
+    from .simulation import run
+
+    parts = split(request.members, workers)
+    if len(parts) < 2:
+        return run(driver, params, request)
+    if getattr(driver, "extras", None) is not None:
+        raise ConfigError(f"workers = {workers}: model {driver.name} records extras that cannot be split by member; "
+                          "allowed: 1")
+    requests = [part_request(request, sl, request.progress and i == 0) for i, sl in enumerate(parts)]
+    with ProcessPoolExecutor(len(parts), mp_context=multiprocessing.get_context("spawn")) as pool:
+        results = list(pool.map(_run_part, [driver.name] * len(parts), [params] * len(parts), requests))
+    return RunResult(time_s=results[0].time_s,
+                     variables={n: torch.cat([r.variables[n] for r in results]) for n in results[0].variables},
+                     status=torch.cat([r.status for r in results]))
+
+
+def expected_run_s(driver, params, request) -> float | None:
+    """Expected one-process run time (s) of ``request`` on the path it takes (compiled or eager), from the
+    driver's measured costs (``run_costs``); None for a driver without them."""
+    costs = getattr(driver, "run_costs", None)
+    if costs is None:
+        return None
+    eager, compiled, compile_s = costs(params, request)
+    return compile_s + compiled if request.compile else eager
+
+
+def resolve_workers(value, driver, params, request) -> int:
+    """``workers = "auto" | N``: ``auto`` is :func:`default_workers` over the request's members."""
+    if value == "auto":
+        return default_workers(request.members, expected_run_s(driver, params, request))
+    return check_workers(value, "workers =")

@@ -1,0 +1,133 @@
+"""Issue 15, compile when it pays: the auto rule, the persistent cache, the progress note, the eager fallback,
+and the benchmarks' clock (all eager and short: no test here compiles)."""
+
+import importlib.util
+import math
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import ngvu_torch as ngvu
+from ngvu_torch import compile_cache
+from ngvu_torch.cell import synapse as syn_mod
+from ngvu_torch.cell import vascular as vas_mod
+from ngvu_torch.cell.unit import UnitModel
+from ngvu_torch.models import RunRequest
+from ngvu_torch.params import load_params
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _request(members: int, duration_s: float, dt_ms=None) -> RunRequest:
+    return RunRequest(member_ids=torch.arange(members), n_units=1, duration_s=duration_s, record=(),
+                      record_dt_ms=50.0, dt_ms=dt_ms)
+
+
+@pytest.mark.parametrize("duration_s, members, compiles", [
+    (0.05, 1, False),  # one window: ~12 s eager against ~100 s of cold compile
+    (0.3, 1, False),
+    (1.0, 1, True),  # the default `ngvu cell`: 250 s eager, ~110 s compiled with its compile
+    (0.5, 1024, True),
+    (3.0, 50, True),
+])
+def test_auto_compiles_the_unit_when_the_eager_time_exceeds_the_compile_time(duration_s, members, compiles):
+    m = UnitModel()
+    ps = load_params(m.submodels, "paper")
+    eager, compiled, compile_s = m.run_costs(ps, _request(members, duration_s))
+    assert m.auto_compile(ps, _request(members, duration_s)) is compiles
+    assert (eager > compile_s + compiled) is compiles
+    # the default 1-s run: about 250 s eager (issue 15 measured 253 s), about a minute and a half to compile
+    if (duration_s, members) == (1.0, 1):
+        assert 200 < eager < 300 and 60 < compile_s < 150 and compiled < 20
+
+
+def test_auto_rule_follows_the_step_count_and_the_batch():
+    m = syn_mod.SynapseModel()
+    ps = load_params(m.submodels, "paper")
+    # break-even of the synapse at small batches: COMPILE_S / (eager - compiled) per step, 1e4 .. 3e4 steps
+    per_step = syn_mod.EAGER_STEP(1) - syn_mod.COMPILED_STEP(1)
+    n_even = syn_mod.COMPILE_S / per_step
+    assert 1e4 < n_even < 3e4
+    dt = 0.02
+    assert not m.auto_compile(ps, _request(1, round(0.9 * n_even) * dt * 1e-3))
+    assert m.auto_compile(ps, _request(1, round(1.1 * n_even) * dt * 1e-3))
+    # the seed step (0.01 ms) takes twice the steps for the same duration
+    d = round(0.7 * n_even) * dt * 1e-3
+    assert not m.auto_compile(ps, _request(1, d)) and m.auto_compile(ps, _request(1, d, dt_ms=0.01))
+    # the costs count padded columns: 1 and 64 members cost the same, 65 more
+    assert syn_mod.EAGER_STEP(1) == syn_mod.EAGER_STEP(64) < syn_mod.EAGER_STEP(65)
+    assert compile_cache.pays(10.0, 1.0, 8.0) and not compile_cache.pays(10.0, 3.0, 8.0)
+
+
+def test_cache_goes_to_the_user_cache_unless_the_user_set_it(tmp_path, monkeypatch):
+    import torch._inductor.config as inductor_config
+    from torch._higher_order_ops.while_loop import while_loop_op
+
+    monkeypatch.delenv(compile_cache.ENV, raising=False)
+    monkeypatch.setenv("NGVU_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.delitem(inductor_config.unsafe_marked_cacheable_functions, "torch.ops.higher_order.while_loop",
+                        raising=False)
+    assert not while_loop_op.cacheable()
+    assert compile_cache.enable() == tmp_path / "cache" / "inductor"
+    assert os.environ[compile_cache.ENV] == str(tmp_path / "cache" / "inductor")
+    assert (tmp_path / "cache" / "inductor").is_dir()
+    assert while_loop_op.cacheable()  # the stepper's while_loop graphs go into the FX graph cache
+    monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "mine"))
+    assert compile_cache.enable() == tmp_path / "mine" and os.environ[compile_cache.ENV] == str(tmp_path / "mine")
+
+
+def _no_compiler(fn, **options):
+    def fail(*args):
+        raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found in torch._inductor.config.cpp.cxx")
+    return fail
+
+
+def test_a_failing_compile_runs_eagerly_with_one_warning_and_the_eager_results(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv(compile_cache.ENV, raising=False)
+    monkeypatch.setenv("NGVU_CACHE_DIR", str(tmp_path))  # enable() sets the cache dir: not the user's
+    monkeypatch.setattr(torch, "compile", _no_compiler)
+    monkeypatch.setattr(compile_cache, "_failed", None)
+    monkeypatch.setattr(syn_mod, "_STEPPERS", {})
+    monkeypatch.setattr(vas_mod, "_COMPILED_RHS", {})
+    kw = dict(members=2, duration_s=0.05, dt_ms=0.05, record=["radius", "ca_astro", "release_events_glu"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ds = ngvu.simulate("unit", compile=True, progress=True, **kw)
+    fallbacks = [w for w in caught if issubclass(w.category, compile_cache.CompileFallbackWarning)]
+    # one warning for the synapse loop and the vascular right-hand side together, naming the reason
+    assert len(fallbacks) == 1 and "No working C++ compiler" in str(fallbacks[0].message)
+    assert compile_cache.failed().startswith("RuntimeError: InvalidCxxCompiler")
+    assert "compiling" in capsys.readouterr().err  # the progress bar said so during the first interval
+    eager = ngvu.simulate("unit", compile=False, **kw)
+    for name in kw["record"]:
+        assert np.array_equal(ds[name].values, eager[name].values), name
+    assert (ds.status.values == 0).all()
+
+
+def _timing():
+    spec = importlib.util.spec_from_file_location("_timing", BENCHMARKS / "_timing.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("bad", [0.0, -38.08, math.nan, math.inf, -math.inf])
+def test_benchmarks_refuse_a_time_that_is_not_finite_and_positive(bad):
+    timing = _timing()
+    with pytest.raises(timing.TimingError, match="must be finite and > 0"):
+        timing.checked(bad, "engine compiled at batch 50")
+    assert timing.checked(0.25) == 0.25
+
+
+def test_every_benchmark_times_through_the_shared_clock():
+    for path in sorted(BENCHMARKS.glob("*.py")):
+        if path.name == "_timing.py":
+            continue
+        text = path.read_text()
+        assert "perf_counter() -" not in text, path.name  # raw differences print unchecked times
+        if "perf_counter" in text:
+            assert "from _timing import" in text, path.name
