@@ -510,25 +510,25 @@ class CoupledModel(DriverBase):
         baseline = {}
         if o["coupling"] == "two-way":
             baseline = {"p_transmural": sol.transmural.double().cpu(), "wss": sol.wall_shear_stress.double().cpu()}
+        req = self._unit_request(params, request, o, cases)
+        req.inputs = req.inputs | baseline
         if o["units"] == "vascular":
             from .cell.unit import _vascular_state
 
-            req = self._unit_request(params, request, o, cases)
-            req.inputs = req.inputs | baseline
-            state = _vascular_state(vparams, req, "paper" if params.preset == "paper" else params.preset,
-                                    request.compile)
             info["calibration"] = "vascular rest at the baseline inputs" if params.preset == "paper" else "none"
-            return state
-        req = self._unit_request(params, request, o, cases)
-        req.inputs = req.inputs | baseline
-        state = self.unit.init(vparams, req)
-        if params.preset == "paper" and o["calibrate"]:
-            window = min(o["calibration_s"], request.duration_s)
-            calibrate(self.unit, vparams, self._unit_request(params, request, o, 1, stimulus=False), state, window,
-                      baseline, cases, info, progress=request.progress)
-        else:
+            return _vascular_state(vparams, req, params.preset, request.compile)
+        window = min(o["calibration_s"], request.duration_s)
+        if params.preset != "paper" or not o["calibrate"] or window < SLOW_DT_S:
             info["calibration"] = ("rest at the baseline inputs and smc_ec.ca_astro_rest" if params.preset == "paper"
                                    else "none (the authors' initial state)")
+            return self.unit.init(vparams, req)
+        # the synapse alone over the window, without stimulus (the control's streams), then the rest at the
+        # astrocyte's own time-mean Ca and one vascular replay (calibrate)
+        drive = synapse_drive(self.unit, vparams, self._unit_request(params, request, o, 1, stimulus=False), window,
+                              progress=request.progress)
+        mean_ca = drive["ca_astro"].mean(dim=0).repeat(cases).to(request.device)
+        state = self.unit.init(vparams, req, rest_inputs={"ca_astro": mean_ca})
+        calibrate(state.vascular, drive, req.inputs["radius_um"].reshape(-1), cases, info)
         return state
 
     # ------------------------------------------------------------------ advance
@@ -774,51 +774,47 @@ def _unit_kind_variables(kind: str) -> tuple[str, ...]:
 
 
 # ---------------------------------------------------------------------------- calibration
-def calibrate(unit: UnitModel, params, request, state, window_s: float, baseline: dict, cases: int, info: dict,
-              progress: bool = False) -> None:
-    """Calibrate the vascular state of ``state`` (a :class:`~ngvu_torch.cell.unit.UnitState` of ``cases``
-    copies of the members of ``request``) so that each unit's time-mean radius over ``window_s`` equals its
-    segment radius at the ``baseline`` network inputs (module docstring). Facts go into ``info``."""
+def synapse_drive(unit: UnitModel, params, request, window_s: float, progress: bool = False) -> dict:
+    """The synapse of every unit of ``request`` alone over ``window_s``: its outputs to the vascular block per
+    exchange window, ``ca_astro`` (uM) and ``glu_cleft`` (mM) ``[windows, batch]`` (float64, on the CPU), and
+    the synapse status ``code`` ``[batch]``."""
     from tqdm.auto import tqdm
 
-    from .cell import vascular as vas_mod
-
     n_win = round(window_s / SLOW_DT_S)
-    info["calibration"] = "none (calibration window shorter than one exchange window)"
-    if n_win < 1:
-        return
     s = unit.synapse.init(params, unit._synapse_request(request))
-    batch = s.batch
-    ca = torch.empty(n_win, batch, dtype=torch.float64)
-    glu = torch.empty(n_win, batch, dtype=torch.float64)
-    with tqdm(total=2 * n_win, desc="calibration", unit="window", disable=not progress, leave=False) as bar:
+    out = {k: torch.empty(n_win, s.batch, dtype=torch.float64) for k in ("ca_astro", "glu_cleft")}
+    with tqdm(total=n_win, desc="calibration (synapse)", unit="window", disable=not progress, leave=False) as bar:
         for k in range(n_win):
             s = unit.synapse.advance(s, SLOW_DT_S)
-            u = unit.window_inputs(s)
-            ca[k], glu[k] = u["ca_astro"].double().cpu(), u["glu_cleft"].double().cpu()
+            for name, v in unit.window_inputs(s).items():
+                out[name][k] = v.double().cpu()
             bar.update(1)
-        v = state.vascular
-        vas = v.vas
-        dev, dtype = v.y.device, v.y.dtype
-        tile = lambda x: x.repeat(cases).to(device=dev)  # noqa: E731  (the control shares the calibration)
-        mean_ca = tile(ca.mean(dim=0))
-        target = tile(request.inputs["radius_um"].reshape(-1).double())
-        rest_inputs = {"ca_astro": mean_ca} | {k: x.reshape(-1).to(dev) for k, x in baseline.items()}
-        y0 = vas.init_state(v.p.double(), target, rest_inputs).to(dtype)
-        syn_code = s.code[:batch].repeat(cases).to(dev)
-        y, code, r_sum = y0.clone(), st.merge(v.code.clone(), syn_code), torch.zeros_like(target)
-        i_r = vas_mod.SCHEMA.idx["radius"]
-        for k in range(n_win):
-            u = {"ca_astro": tile(ca[k]).to(dtype), "glu_cleft": tile(glu[k]).to(dtype)}
-            y, code = vas.advance(y, v.p, u | v.net_inputs, SLOW_DT_S, code)
-            r_sum += y[i_r].double()
-            bar.update(1)
-    mean_r = r_sum / n_win
-    factor = (target / mean_r).to(dtype)
-    y0[i_r] *= factor
-    y0[vas_mod.SCHEMA.idx["r0_pas"]] *= factor
-    v.y = torch.where(st.fatal(code)[None], v.y, y0)
+    out["code"] = s.code[: s.batch].cpu()
+    return out
+
+
+def calibrate(v, drive: dict, target_um: torch.Tensor, cases: int, info: dict) -> None:
+    """Scale the calibrated rest of the vascular state ``v`` (``cases`` copies of the batch of ``drive``) so that
+    the time-mean radius of a replay with the synapse outputs ``drive`` equals ``target_um`` (module docstring):
+    R0_pas and the initial radius times R_seg / mean(R), exact for the degree-one homogeneous wall."""
+    from .cell import vascular as vas_mod
+
+    dev, dtype = v.y.device, v.y.dtype
+    n_win = drive["ca_astro"].shape[0]
+    tile = lambda x: x.repeat(cases).to(device=dev, dtype=dtype)  # noqa: E731  (the control shares the calibration)
+    i_r = vas_mod.SCHEMA.idx["radius"]
+    y, code = v.y.clone(), st.merge(v.code.clone(), drive["code"].repeat(cases).to(dev))
+    r_sum = torch.zeros(y.shape[1], dtype=torch.float64, device=dev)
+    for k in range(n_win):
+        u = {"ca_astro": tile(drive["ca_astro"][k]), "glu_cleft": tile(drive["glu_cleft"][k])}
+        y, code = v.vas.advance(y, v.p, u | v.net_inputs, SLOW_DT_S, code)
+        r_sum += y[i_r].double()
+    factor = (target_um.to(dev).double() / (r_sum / n_win)).to(dtype)
+    v.y = v.y.clone()
+    v.y[i_r] *= factor
+    v.y[vas_mod.SCHEMA.idx["r0_pas"]] *= factor
     v.code = st.merge(v.code, code)
+    mean_ca = drive["ca_astro"].mean(dim=0)
     info["calibration"] = (f"time-mean radius over the first {n_win * SLOW_DT_S:g} s = segment radius: rest at the "
                            "baseline inputs and the astrocyte's time-mean Ca, then R0_pas scaled by one vascular replay")
     info["calibration_window_s"] = n_win * SLOW_DT_S

@@ -57,6 +57,18 @@ def test_mass_balance_at_every_node_in_every_beat(net):
         assert float((sol.boundary_flux.sum() - sol.leakage.sum()).abs() / scale) < 1e-9  # closed tissue
 
 
+def test_batched_flow_solve_is_member_invariant(net):
+    """A member's flow does not depend on the other members of the batch (bitwise)."""
+    model, params, request = _driver(net, units="frozen")
+    flow = model.init(params, request).micro.flow
+    r = torch.as_tensor(net.radii)[None] * torch.tensor([[1.0], [1.3], [0.8]])
+    q0 = torch.tensor([0.46e-6, 0.3e-6, 0.5e-6], dtype=torch.float64)
+    batch = flow.solve(r, q0=q0)
+    for m in range(3):
+        alone = flow.solve(r[m:m + 1], q0=q0[m:m + 1])
+        assert torch.equal(alone.flow[0], batch.flow[m]) and torch.equal(alone.p_tissue[0], batch.p_tissue[m])
+
+
 def test_frozen_units_give_the_flows_of_ngvu_micro(net):
     model, params, request = _driver(net, units="frozen")
     state = model.init(params, request)
@@ -191,3 +203,60 @@ def test_coupled_long_baseline_consistency():
     rel = ds.radius.isel(member=0).mean("time") / ds.segment_radius
     assert float(abs(rel - 1).max()) < 0.02
     assert float(ds.unit_radius.std()) > 0.01 * float(ds.unit_radius.mean())  # the fluctuations are kept
+
+
+ENSEMBLE = """
+model = "coupled"
+preset = "paper"
+duration_s = 0.05
+dt_ms = 0.05
+n_units = 50
+members = 2
+compile = false
+seed = 3
+chunk_size = {chunk}
+[options]
+network = "synthetic:0"
+inflow = "fixed"
+grid = 8
+oxygen_preset = "seed"
+coupling_dt_s = 0.05
+oxygen_dt_s = 0.05
+trace_s = 0.0
+representative = false
+[record]
+variables = ["radius", "flow", "wss"]
+dt_ms = 50.0
+[sampler]
+method = "lhs"
+[params."astrocyte.v_beta"]
+dist = "uniform"
+low = 0.3
+high = 0.7
+[qoi]
+mean_radius = {{ kind = "mean", variable = "radius" }}
+"""
+
+
+def test_ensemble_of_the_coupled_model_is_chunk_invariant(tmp_path):
+    """Registered in the ensemble layer: 2 members with a sampled unit parameter, chunks of 2 and 1 give
+    bitwise the same store (the batched flow solve freezes converged members); a non-segment variable is
+    refused in [record]."""
+    from ngvu_torch.ensemble.runner import run_ensemble
+    from ngvu_torch.ensemble.spec import load_spec
+    from test_ensemble_support import assert_stores_identical
+
+    stores = []
+    for chunk in (2, 1):
+        (tmp_path / f"c{chunk}.toml").write_text(ENSEMBLE.format(chunk=chunk))
+        spec = load_spec(tmp_path / f"c{chunk}.toml", out=str(tmp_path / f"c{chunk}.zarr"))
+        assert run_ensemble(spec, progress=False).status_counts == {"ok": 2}
+        stores.append(spec.out)
+    assert_stores_identical(*stores)
+    ds = xr.open_zarr(stores[0])
+    assert ds.radius.dims == ("member", "unit", "time") and ds.radius.attrs["units"] == "um"
+    assert float(ds.mean_radius.std()) > 0  # the sampled parameter acts
+    bad = ENSEMBLE.format(chunk=2).replace('"radius", "flow", "wss"', '"radius", "q0"')
+    (tmp_path / "bad.toml").write_text(bad)
+    with pytest.raises(ConfigError, match="'q0' has dims"):
+        load_spec(tmp_path / "bad.toml")

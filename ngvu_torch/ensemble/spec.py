@@ -253,6 +253,10 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
         if v not in model.variables:
             raise ConfigError(f"{w}: [record] variables: unknown variable {v!r} of model {model_name}; "
                               f"allowed: {', '.join(model.variables)}")
+        if model.variable_dims(v) != (model.axis,):
+            per_axis = [n for n in model.variables if model.variable_dims(n) == (model.axis,)]
+            raise ConfigError(f"{w}: [record] variables: {v!r} has dims {model.variable_dims(v)}; an ensemble store "
+                              f"keeps (member, {model.axis}, time) variables: {', '.join(per_axis)}")
     if len(set(record)) != len(record):
         raise ConfigError(f"{w}: [record] variables = {record!r} lists a variable twice")
     if dt_ms is not None and record_dt < dt_ms:

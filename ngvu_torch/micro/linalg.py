@@ -150,28 +150,36 @@ def cg(matvec, precond, b: torch.Tensor, weight: torch.Tensor, rtol=1e-12, maxit
 
     When the recursive residual meets ``rtol`` the true residual is recomputed; if rounding made
     them differ (badly scaled systems), CG restarts from the current iterate (iterative refinement).
+    Each member and column freezes once it has converged (alpha = 0 from then on), so its result does
+    not depend on the other members of the batch: bitwise, whatever the batch (chunk invariance).
     """
     x = torch.zeros_like(b)
     bn = _wnorm(b, weight).clamp_min(torch.finfo(b.dtype).tiny)
+    rtol = torch.as_tensor(rtol, dtype=b.dtype, device=b.device)
+    done = torch.zeros(b.shape[0], b.shape[2], dtype=torch.bool, device=b.device)
     total = 0
     for _ in range(restarts + 1):
         r = b - matvec(x)
-        if bool((_wnorm(r, weight) / bn <= rtol).all()):
+        done = done | (_wnorm(r, weight) / bn <= rtol)
+        if bool(done.all()):
             break
+        live = ~done
         z = precond(r)
-        p = z.clone()
+        p = torch.where(live[:, None], z, 0.0)
         rz = (r * z).sum(dim=1)
         for _ in range(maxiter):
             total += 1
             ap = matvec(p)
-            alpha = (rz / (p * ap).sum(dim=1).where(rz != 0, torch.ones_like(rz)))[:, None]
+            alpha = (rz / (p * ap).sum(dim=1).where(live & (rz != 0), torch.ones_like(rz))).where(live, 0.0)[:, None]
             x.addcmul_(alpha, p)
             r.addcmul_(alpha, ap, value=-1.0)
-            if bool((_wnorm(r, weight) / bn <= 0.1 * rtol).all()):  # margin for the true residual
+            live = live & ~(_wnorm(r, weight) / bn <= 0.1 * rtol)  # margin for the true residual
+            if not bool(live.any()):
                 break
             z = precond(r)
             rz_new = (r * z).sum(dim=1)
-            p = p.mul_((rz_new / rz.where(rz != 0, torch.ones_like(rz)))[:, None]).add_(z)
+            beta = (rz_new / rz.where(rz != 0, torch.ones_like(rz))).where(live, 0.0)
+            p = torch.where(live[:, None], p.mul_(beta[:, None]).add_(z), 0.0)
             rz = rz_new
     return x, KrylovInfo(total, _wnorm(b - matvec(x), weight) / bn)
 
