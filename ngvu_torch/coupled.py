@@ -52,6 +52,8 @@ tissue box (the mean of the two middle cell layers when nz is even) in mmHg and 
 from __future__ import annotations
 
 import math
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -213,6 +215,17 @@ def _number(text: str, key: str) -> float:
         return float(text)
     except ValueError:
         raise ConfigError(f"--stimulus: {key}={text!r} is not a number") from None
+
+
+@contextmanager
+def _timed(info: dict, phase: str):
+    """Add the wall time of the block to ``info["timing_s"][phase]`` (where a coupled run spends its time)."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        times = info.setdefault("timing_s", {})
+        times[phase] = times.get(phase, 0.0) + time.perf_counter() - t0
 
 
 # ---------------------------------------------------------------------------- state
@@ -452,16 +465,19 @@ class CoupledModel(DriverBase):
         m = request.members
         dt_s = self.grain_ms(params, request) * 1e-3
         info = {}
-        q0, q_sub = self._inflow(params, request, o, info)
+        with _timed(info, "arterial"):
+            q0, q_sub = self._inflow(params, request, o, info)
         q0, q_sub = q0.repeat(cases), q_sub.repeat(cases, 1)
         micro_req = replace(request, member_ids=request.member_ids.repeat(cases), n_units=net.n_segments,
                             per_member={}, per_unit={}, network=net, record=(),
                             inputs={"q0": q0}, options=self._micro_options(params, o), dt_ms=None)
-        micro = self.micro.init(params, micro_req)
+        with _timed(info, "flow_oxygen_init"):
+            micro = self.micro.init(params, micro_req)
         radius = torch.as_tensor(net.radii_um, dtype=request.dtype, device=request.device).expand(m * cases, -1).clone()
         units = None
         if o["units"] != "frozen":
-            units = self._init_units(params, request, o, cases, micro, info)
+            with _timed(info, "units_init_calibration"):
+                units = self._init_units(params, request, o, cases, micro, info)
         code = torch.zeros(m * cases, dtype=torch.int8, device=request.device)
         state = CoupledState(units, micro, q0.to(request.device), q_sub.to(request.device), radius, cases, dt_s, code,
                              info=info)
@@ -556,10 +572,12 @@ class CoupledModel(DriverBase):
             net_inputs = None
             if o["coupling"] == "two-way":
                 net_inputs = {"p_transmural": sol.transmural, "wss": sol.wall_shear_stress}
-            self.micro.advance(state.micro, sub_s)
+            with _timed(state.info, "oxygen"):
+                self.micro.advance(state.micro, sub_s)
             if state.units is not None:
-                self._advance_units(state, sub_s, net_inputs, o)
-                state.radius_um = self._unit_radius(state)
+                with _timed(state.info, "units"):
+                    self._advance_units(state, sub_s, net_inputs, o)
+                    state.radius_um = self._unit_radius(state)
             state.t_s += sub_s
         self._set_flow(state, state.q0)
         if state.vtk is not None and state.t_s >= state.vtk_next_s - 1e-9:
@@ -629,7 +647,8 @@ class CoupledModel(DriverBase):
     def _set_flow(self, state, q0) -> None:
         """Flow at the current radii and inflow ``q0`` [B] (cm^3/s); a member whose radii leave the Pries
         law's range keeps its last valid radii (capillary status OUT_OF_RANGE)."""
-        self.micro.set_inputs(state.micro, {"radius_um": state.radius_um, "q0": q0})
+        with _timed(state.info, "flow"):
+            self.micro.set_inputs(state.micro, {"radius_um": state.radius_um, "q0": q0})
 
     def _write_vtk(self, state) -> None:
         micro, n1 = state.micro, state.micro.flow.n1

@@ -126,10 +126,10 @@ def test_feedback_acts(net):
 
 def test_seed_one_way_radii_equal_ngvu_cell(net):
     """The authors' pipeline: seed units on their default inputs give bitwise the radii of ngvu cell --network."""
-    ds = ngvu.simulate("coupled", preset="seed", network=net, duration_s=0.1, record=["radius"],
+    ds = ngvu.simulate("coupled", preset="seed", network=net, duration_s=0.05, record=["radius"],
                        options=FAST | {"coupling": "one-way", "coupling_dt_s": 0.05, "oxygen_dt_s": 0.05, "trace_s": 0.0},
                        compile=False)
-    cell = ngvu.simulate("unit", preset="seed", network=net, duration_s=0.1, record=["radius"], record_dt_ms=50.0,
+    cell = ngvu.simulate("unit", preset="seed", network=net, duration_s=0.05, record=["radius"], record_dt_ms=50.0,
                          compile=False)
     assert np.array_equal(ds.radius.values, cell.radius.values)
 

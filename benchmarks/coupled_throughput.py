@@ -1,0 +1,74 @@
+"""The coupled model's throughput: the paper scenario (50 units x 60 s, two-way per heartbeat) for 1 and
+16 members, with the table of where the time goes (arterial, units and their calibration, flow, oxygen,
+I/O) and the seed authors' pipeline beside it (295 s of Octave per vessel-second for the 0D part alone,
+../shared/reference/notes). Prints a table and writes benchmarks/results/coupled_throughput.json.
+
+    python benchmarks/coupled_throughput.py                       # paper scenario (brain99 if fetched)
+    python benchmarks/coupled_throughput.py --duration 4 --members 1 4    # a quick look
+
+Accuracy beside the speed: every segment's time-mean radius / network radius (baseline calibration).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _timing import checked, elapsed  # noqa: E402
+
+AUTHORS_S_PER_UNIT_S = 295.0  # Octave, 0D part of the seed pipeline, per simulated vessel-second
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--members", type=int, nargs="+", default=[1, 16])
+    ap.add_argument("--network", default=None, help="default: brain99 if fetched, else synthetic:0")
+    ap.add_argument("--json", default=str(Path(__file__).parent / "results" / "coupled_throughput.json"))
+    args = ap.parse_args(argv)
+
+    import ngvu_torch as ngvu
+    from ngvu_torch.data import cache_state
+    from ngvu_torch.outputs import write_dataset
+
+    network = args.network or ("brain99" if cache_state("brain99") == "cached" else "synthetic:0")
+    rows = []
+    for m in args.members:
+        t0 = time.perf_counter()
+        ds = ngvu.simulate("coupled", members=m, duration_s=args.duration, options={"network": network},
+                           compile=True, progress=True)
+        wall = elapsed(t0, f"{m} members")
+        t1 = time.perf_counter()
+        with tempfile.TemporaryDirectory() as d:
+            write_dataset(ds, Path(d) / "run.zarr")
+        io = elapsed(t1, "write")
+        timing = json.loads(ds.attrs["coupled"]).get("timing_s", {})
+        rel = (ds.radius.mean("time") / ds.segment_radius).values
+        unit_s = m * ds.sizes["segment"] * args.duration
+        rows.append({"members": m, "wall_s": wall, "io_s": io, **{f"{k}_s": checked(v, k) for k, v in timing.items()
+                                                                   if v > 0},
+                     "unit_s_per_wall_s": unit_s / wall, "x_authors_0d": unit_s * AUTHORS_S_PER_UNIT_S / wall,
+                     "mean_radius_rel_err_max": float(np.abs(rel - 1).max()),
+                     "status": [int(s) for s in ds.status.values]})
+    keys = sorted({k for r in rows for k in r if k.endswith("_s") and k != "wall_s"})
+    head = ["members", "wall_s", *keys, "unit_s_per_wall_s", "x_authors_0d", "mean_radius_rel_err_max"]
+    print(f"coupled model, network {network}, {args.duration:g} s, paper preset, two-way, compiled units")
+    print(" | ".join(head))
+    for r in rows:
+        print(" | ".join(f"{r.get(k, 0):.4g}" if isinstance(r.get(k, 0), float) else str(r.get(k)) for k in head))
+    if len(rows) > 1:
+        print(f"{rows[-1]['members']} members / 1 member wall time: {rows[-1]['wall_s'] / rows[0]['wall_s']:.2f}")
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps({"network": network, "duration_s": args.duration, "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
