@@ -39,6 +39,7 @@ from ..compile_cache import CompileOrEager
 from ..errors import ConfigError
 from ..integrate import status as st
 from ..integrate.implicit import jacobian, ros2_adaptive
+from ..integrate.splitting import PAD, pad_columns
 from ..params.loader import ParamSet
 from ..units import pa_to_mmhg
 from . import crossbridge, endfoot, nitric_oxide, smc_ec, wall
@@ -211,7 +212,15 @@ class Vascular:
         Columns whose ROS2 error estimate exceeds ``rtol`` (default :attr:`rtol`, relative to
         |y| + :attr:`floor` in state units) or that would leave their physical range take shorter
         substeps (:func:`ngvu_torch.integrate.implicit.ros2_adaptive`). ``clamp_radius`` holds R fixed;
-        ``hold_no`` (bool ``[batch]``) holds Ca_n and nNOS of those columns."""
+        ``hold_no`` (bool ``[batch]``) holds Ca_n and nNOS of those columns. The batch is padded to a
+        multiple of :data:`~ngvu_torch.integrate.splitting.PAD` columns (every column through the same
+        vectorised kernel path), so a column's result does not depend on the batch size (chunk invariance)."""
+        batch = y.shape[1]
+        if batch % PAD:
+            pad = lambda x: pad_columns(x, batch) if torch.is_tensor(x) and x.dim() else x  # noqa: E731
+            u = {k: pad(torch.as_tensor(v)) for k, v in (inputs or {}).items()} or None
+            out = self.step(pad(y), pad(p), u, dt_s, clamp_radius, rtol, None if hold_no is None else pad(hold_no))
+            return out[:, :batch]
         rtol = self.rtol if rtol is None else rtol
         u = self._inputs(p, inputs)
         width = y.shape[1]
