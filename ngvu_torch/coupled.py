@@ -27,10 +27,10 @@ the vascular block one way (astrocytic Ca, cleft Glu) and nothing flows back, so
 path is fixed by its parameters and random streams. Calibration (a) runs the synapse of every unit
 alone over the calibration window W (``calibration_s``, default min(duration, 60 s)) without stimulus
 and keeps its 50-ms outputs to the vascular block; (b) finds the vascular rest of each unit at its own
-baseline inputs (the flow at the network radii in two-way, the defaults in one-way) and at the time
-mean of its astrocytic Ca over W, and calibrates R0_pas there (resting radius = segment radius); (c)
-replays the vascular block over W with the stored synapse outputs and scales R0_pas and the initial
-radius by R_seg / mean(R). With h = h_over_R R (``wall.constant_area = 0``) and no radius-dependent
+baseline inputs (the flow at the network radii in two-way, the defaults in one-way) with R0_pas so that
+the resting radius is the segment radius; (c) replays the vascular block over W with the stored synapse
+outputs (the astrocyte's own Ca trajectory, not only its mean: a rest at a mean Ca above about 0.2 uM
+can be unstable, vasomotion) and scales R0_pas and the initial radius by R_seg / mean(R). With h = h_over_R R (``wall.constant_area = 0``) and no radius-dependent
 shear term (``nitric_oxide.wss_radius_factor = 0``, set by this model in two-way) the wall equations
 are homogeneous of degree one in (R, R0_pas), so the scaled replay has exactly the segment radius
 as its time mean over W; the spontaneous astrocytic oscillations and the radius fluctuations they
@@ -538,12 +538,11 @@ class CoupledModel(DriverBase):
             info["calibration"] = ("rest at the baseline inputs and smc_ec.ca_astro_rest" if params.preset == "paper"
                                    else "none (the authors' initial state)")
             return self.unit.init(vparams, req)
-        # the synapse alone over the window, without stimulus (the control's streams), then the rest at the
-        # astrocyte's own time-mean Ca and one vascular replay (calibrate)
+        # the synapse alone over the window, without stimulus (the control's streams), then one vascular replay
+        # of the astrocyte's own Ca trajectory from the rest at the baseline inputs (calibrate)
         drive = synapse_drive(self.unit, vparams, self._unit_request(params, request, o, 1, stimulus=False), window,
                               progress=request.progress)
-        mean_ca = drive["ca_astro"].mean(dim=0).repeat(cases).to(request.device)
-        state = self.unit.init(vparams, req, rest_inputs={"ca_astro": mean_ca})
+        state = self.unit.init(vparams, req)
         calibrate(state.vascular, drive, req.inputs["radius_um"].reshape(-1), cases, info)
         return state
 

@@ -68,9 +68,7 @@ class VascularState:
         return self.windows * SLOW_DT_S
 
 
-def _vascular_state(params, request, preset: str, compile_rhs: bool, rest_inputs=None) -> VascularState:
-    """The vascular block of ``request``; ``rest_inputs`` (e.g. ``ca_astro`` ``[batch]``, uM) join the held
-    network inputs for the resting state only (the coupled model's calibration at the astrocyte's mean Ca)."""
+def _vascular_state(params, request, preset: str, compile_rhs: bool) -> VascularState:
     members, n_units = request.members, request.n_units
     batch = members * n_units
     dev, dtype = request.device, request.dtype
@@ -80,7 +78,7 @@ def _vascular_state(params, request, preset: str, compile_rhs: bool, rest_inputs
     cols = syn_mod.batch_columns(request, batch)
     pv = vas.param_table(batch, {k: v for k, v in cols.items() if k in vas.param_names} or None,
                          dtype=dtype, device=dev)
-    yv = vas.init_state(pv, radius, (inputs | dict(rest_inputs or {})) or None)
+    yv = vas.init_state(pv, radius, inputs or None)
     if compile_rhs:
         vas.compile()
     return VascularState(vas, yv, pv, inputs, torch.zeros(batch, dtype=torch.int8, device=dev), members, n_units)
@@ -180,14 +178,13 @@ class UnitModel(_CellDriver):
         return self.synapse.resolved_options(params, self._synapse_request(request)) | {
             "compile_vascular": request.compile if cv is None else cv}
 
-    def init(self, params, request, rest_inputs=None) -> UnitState:
-        """The unit batch at t = 0; ``rest_inputs``: extra inputs of the vascular resting state (paper)."""
+    def init(self, params, request) -> UnitState:
         dt = self.dt_ms(params, request)
         n_fast = round(SLOW_DT_MS / dt)
         if abs(n_fast * dt - SLOW_DT_MS) > 1e-9 * SLOW_DT_MS:
             raise ConfigError(f"--dt {dt} ms must divide the exchange step {SLOW_DT_MS} ms")
         compile_vascular = self.resolved_options(params, request)["compile_vascular"]
-        vascular = _vascular_state(params, request, params.preset, compile_vascular, rest_inputs)
+        vascular = _vascular_state(params, request, params.preset, compile_vascular)
         return UnitState(self.synapse.init(params, self._synapse_request(request)), vascular)
 
     def advance(self, state: UnitState, duration_s: float, inputs=None) -> UnitState:
