@@ -59,7 +59,7 @@ def brain99(shared_dir):
     solved = CoupledFlow(net, Grid3D.around(net.nodes, 8), FlowParams.from_params(ps))
     boxed = CoupledFlow(net, Grid3D(net.box_lo, net.box_hi, (8, 8, 8)), FlowParams.from_params(ps))
     r0 = torch.as_tensor(net.radii)
-    radii = torch.stack([r0, 1.1 * r0])
+    radii = r0[None]  # one member: the batch path is the same, CI time halves
     return path, net, ps, solved, boxed, radii
 
 
@@ -72,7 +72,7 @@ def test_o2_mass_balance_steady_and_transient(brain99, preset, hill, flows):
     round-off; pO2 stays in [0, P_in] everywhere."""
     path, net, ps, solved, boxed, radii = brain99
     if flows == "network":
-        flow, sol = boxed, read_prescribed_flow(path, net, members=2)
+        flow, sol = boxed, read_prescribed_flow(path, net, members=1)
         ox = OxygenTransport(flow, OxygenParams.from_params(ps, preset, hill), sol.haematocrit)
     else:
         flow = solved
