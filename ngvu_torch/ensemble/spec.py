@@ -253,7 +253,7 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
         if v not in model.variables:
             raise ConfigError(f"{w}: [record] variables: unknown variable {v!r} of model {model_name}; "
                               f"allowed: {', '.join(model.variables)}")
-        if model.variable_dims(v) != (model.axis,):
+        if getattr(model, "axis", None) is not None and model.variable_dims(v) != (model.axis,):
             per_axis = [n for n in model.variables if model.variable_dims(n) == (model.axis,)]
             raise ConfigError(f"{w}: [record] variables: {v!r} has dims {model.variable_dims(v)}; an ensemble store "
                               f"keeps (member, {model.axis}, time) variables: {', '.join(per_axis)}")
