@@ -241,7 +241,6 @@ class CoupledState:
     radius_um: torch.Tensor  # [B, n_seg]
     cases: int
     dt_s: float
-    code: torch.Tensor  # int8 [B]
     t_s: float = 0.0
     rep: dict = field(default_factory=dict)  # representative unit: name -> list of [cases*M] tensors
     rep_t: list = field(default_factory=list)
@@ -478,8 +477,7 @@ class CoupledModel(DriverBase):
         if o["units"] != "frozen":
             with _timed(info, "units_init_calibration"):
                 units = self._init_units(params, request, o, cases, micro, info)
-        code = torch.zeros(m * cases, dtype=torch.int8, device=request.device)
-        state = CoupledState(units, micro, q0.to(request.device), q_sub.to(request.device), radius, cases, dt_s, code,
+        state = CoupledState(units, micro, q0.to(request.device), q_sub.to(request.device), radius, cases, dt_s,
                              info=info)
         self._info = info
         if units is not None:
@@ -744,18 +742,17 @@ class CoupledModel(DriverBase):
         """The representative unit's records, the fine traces and the arterial beat along the path."""
         variables, coords = {}, {}
         m = state.radius_um.shape[0] // state.cases
-        if state.rep_t:
-            coords["unit_time"] = ("unit_time", np.asarray(state.rep_t), {"units": "s", "long_name": "time"})
-            for name, vals in state.rep.items():
+        for prefix, times, series, note in (("unit", state.rep_t, state.rep, "representative unit"),
+                                            ("trace", state.trace_t, state.trace,
+                                             f"representative unit, every {TRACE_DT_MS:g} ms")):
+            if not times:
+                continue
+            dim = f"{prefix}_time"
+            coords[dim] = (dim, np.asarray(times), {"units": "s", "long_name": "time"})
+            for name, vals in series.items():
                 units, long_name = UNIT_VARIABLES[name]
-                variables[f"unit_{name}"] = (("member", "unit_time"), torch.stack(vals, dim=-1)[:m], units,
-                                             f"{long_name} (representative unit)")
-        if state.trace_t:
-            coords["trace_time"] = ("trace_time", np.asarray(state.trace_t), {"units": "s", "long_name": "time"})
-            for name, vals in state.trace.items():
-                units, long_name = UNIT_VARIABLES[name]
-                variables[f"trace_{name}"] = (("member", "trace_time"), torch.stack(vals, dim=-1)[:m], units,
-                                              f"{long_name} (representative unit, every {TRACE_DT_MS:g} ms)")
+                variables[f"{prefix}_{name}"] = (("member", dim), torch.stack(vals, dim=-1)[:m], units,
+                                                 f"{long_name} ({note})")
         beats = getattr(self, "_beats", None)
         if beats:
             b0 = beats[0]
