@@ -67,11 +67,11 @@ def test_failures_isolated(ref):
 
 
 def test_sigkill_then_resume_on_dask_equals_one_chunk_run(ref):
-    """Chunk size 2: a CLI run killed after its first chunk, resumed by a 2-worker dask cluster."""
+    """Chunk size 2: a one-process CLI run killed after its first chunk, resumed by a 2-worker dask cluster."""
     d, spec, _ = ref
     out = d / "killed.zarr"
     cmd = [sys.executable, "-m", "ngvu_torch.cli", "ensemble", str(d / "spec.toml"), "--out", str(out),
-           "--chunk-size", "2", "--no-progress"]
+           "--chunk-size", "2", "--workers", "1", "--no-progress"]  # one process: chunk 0 ends first
     proc = subprocess.Popen(cmd, env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     flags = out / "progress" / "chunk_complete" / "c"
