@@ -102,7 +102,7 @@ FIXED_NEEDS = {  # name -> the variables (or coordinates) it needs
     "arterial": ("arterial_pressure", "arterial_flow", "vessel_name", "sample_phase"),
     "slice_flow": ("velocity_tissue_slice",),
     "slice_po2": ("po2_tissue_slice",),
-    "hyperemia": ("radius", "flow", "po2_tissue_mean", "activated"),
+    "hyperemia": ("radius", "flow", "po2_tissue_wall", "po2_tissue_mean", "activated"),
 }
 NAMES = (*LINE_FIGURES, *FIXED_NEEDS)
 
@@ -170,10 +170,12 @@ def requirements(ds: xr.Dataset, name: str) -> tuple[list[str], list[str]]:
         return needs, missing
     needs = list(FIXED_NEEDS[name])
     missing = [n for n in needs if n not in ds]
-    if name == "hyperemia":
-        needs = ["case (stimulus, control)", *needs[:-1], "activated (True for some segment)"]
+    if name == "hyperemia":  # the tissue pO2 next to the activated segments, else the box mean
+        needs = ["case (stimulus, control)", "radius", "flow", "po2_tissue_wall or po2_tissue_mean",
+                 "activated (True for some segment)"]
         active = "activated" in ds and bool(np.asarray(ds["activated"].values, dtype=bool).any())
-        missing = [n for n, ok in zip(needs, (_has_cases(ds), *(n in ds for n in needs[1:-1]), active)) if not ok]
+        ok = (_has_cases(ds), "radius" in ds, "flow" in ds, "po2_tissue_wall" in ds or "po2_tissue_mean" in ds, active)
+        missing = [n for n, good in zip(needs, ok) if not good]
     return needs, missing
 
 
@@ -380,7 +382,8 @@ def _hyperemia_figure(ds, name, members, case) -> Figure:
         _set_labels(ax, xlabel, da.attrs["long_name"], [da.attrs["units"]])
     n = int(np.asarray(ds["activated"].values, dtype=bool).sum())
     fig.suptitle(_title(ds, f"functional hyperemia, stimulus against control: dilation and flow of the {n} of "
-                        f"{ds.sizes['segment']} segments activated, mean tissue pO2", members, None), fontsize=9)
+                        f"{ds.sizes['segment']} segments activated, tissue pO2 "
+                        f"{'next to them' if 'po2_tissue_wall' in ds else '(box mean)'}", members, None), fontsize=9)
     return fig
 
 

@@ -176,6 +176,15 @@ def test_stimulus_and_control_give_the_hyperemia_figure(tmp_path):
     hyperemia = fg.figure(ds, "hyperemia")
     np.testing.assert_allclose(hyperemia.axes[0].lines[0].get_ydata(), 10.0, rtol=1e-12)
     assert "3 of 5 segments activated" in hyperemia.texts[0].get_text()
+    assert "(box mean)" in hyperemia.texts[0].get_text()
+    # with the tissue pO2 next to each segment, the change is the activated segments' mean of it
+    wall = ds["po2_vessel"] * 0.5
+    raised = xr.DataArray(np.where(ACTIVATED, 3.0, -40.0), dims="segment") * (ds.case == "stimulus")
+    ds["po2_tissue_wall"] = (wall + raised).assign_attrs(units="mmHg", long_name="tissue pO2 at the vessel wall")
+    np.testing.assert_allclose(fg.hyperemia(ds)["po2_change"].isel(member=[0, 1]).values, 3.0, rtol=1e-12)
+    assert "next to them" in fg.figure(ds, "hyperemia").texts[0].get_text()
+    with pytest.raises(ConfigError, match="needs case .*po2_tissue_wall or po2_tissue_mean.*lacks po2_tissue_wall or "):
+        fg.hyperemia(ds.drop_vars(["po2_tissue_wall", "po2_tissue_mean"]))
 
 
 def test_cli_refuses_what_is_no_coupled_store(tmp_path, capsys):
