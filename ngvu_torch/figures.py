@@ -42,6 +42,7 @@ Drawing uses :class:`matplotlib.figure.Figure` on the Agg canvas (no pyplot stat
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 import warnings
@@ -372,18 +373,31 @@ def hyperemia(ds: xr.Dataset) -> xr.Dataset:
     })
 
 
+def _stimulus_window(ds) -> tuple[float, float] | None:
+    """(start, end) of the stimulus train in s, from the run's resolved options (``config`` attribute)."""
+    try:
+        stim = json.loads(ds.attrs["config"])["options"]["stimulus"]
+        return float(stim["start_s"]), float(stim["start_s"]) + float(stim["duration_s"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def _hyperemia_figure(ds, name, members, case) -> Figure:
     h = hyperemia(ds)
     fig, axes = _new_figure(3)
     t, xlabel, _ = _time_axis(ds, ds["radius"])
+    train = _stimulus_window(ds)
     for ax, (var, da) in zip(axes[:, 0], h.data_vars.items()):
         _band(ax, t, _member_values(da, members, "time"), "stimulus vs control")
         ax.axhline(0.0, color="grey", linewidth=0.6)
+        if train is not None:
+            ax.axvspan(*train, color="orange", alpha=0.15, label="stimulus train")
+            ax.legend(loc="upper left", fontsize=7)
         _set_labels(ax, xlabel, da.attrs["long_name"], [da.attrs["units"]])
     n = int(np.asarray(ds["activated"].values, dtype=bool).sum())
-    fig.suptitle(_title(ds, f"functional hyperemia, stimulus against control: dilation and flow of the {n} of "
-                        f"{ds.sizes['segment']} segments activated, tissue pO2 "
-                        f"{'next to them' if 'po2_tissue_wall' in ds else '(box mean)'}", members, None), fontsize=9)
+    fig.suptitle(_title(ds, f"functional hyperemia: {n} of {ds.sizes['segment']} segments activated, stimulus vs "
+                        f"control\ntissue pO2 {'next to them' if 'po2_tissue_wall' in ds else '(box mean)'}",
+                        members, None), fontsize=9)
     return fig
 
 

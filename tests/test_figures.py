@@ -1,6 +1,7 @@
 """``ngvu figures``: every figure of a coupled run store (the schema of ``ngvu run``), from a fabricated
 store: 3 members (one failed), 6 s, a 3 x 4 slice, 5 segments."""
 
+import json
 import warnings
 
 import numpy as np
@@ -183,6 +184,10 @@ def test_stimulus_and_control_give_the_hyperemia_figure(tmp_path):
     ds["po2_tissue_wall"] = (wall + raised).assign_attrs(units="mmHg", long_name="tissue pO2 at the vessel wall")
     np.testing.assert_allclose(fg.hyperemia(ds)["po2_change"].isel(member=[0, 1]).values, 3.0, rtol=1e-12)
     assert "next to them" in fg.figure(ds, "hyperemia").texts[0].get_text()
+    assert not fg.figure(ds, "hyperemia").axes[0].patches  # no stimulus in the attributes: no train drawn
+    ds.attrs["config"] = json.dumps({"options": {"stimulus": {"start_s": 1.0, "duration_s": 2.0}}})
+    (span,) = fg.figure(ds, "hyperemia").axes[0].patches  # the train, from the resolved options
+    assert span.get_label() == "stimulus train"
     with pytest.raises(ConfigError, match="needs case .*po2_tissue_wall or po2_tissue_mean.*lacks po2_tissue_wall or "):
         fg.hyperemia(ds.drop_vars(["po2_tissue_wall", "po2_tissue_mean"]))
 
