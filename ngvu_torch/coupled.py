@@ -395,6 +395,43 @@ class CoupledModel(DriverBase):
         o = self.parse_options(request.options)
         return o["units"] == "full" and self.unit.auto_compile(params, self._unit_request(params, request, o, 1))
 
+    def run_costs(self, params, request):
+        """Expected seconds ``(eager, compiled, compile)`` with full units: the units of every case
+        (:meth:`UnitModel.run_costs`) times 1 + W / duration for the calibration (the synapse over W once more
+        and one vascular replay of W); None for vascular or frozen units (the flow and oxygen solves have no
+        cost model, so such runs stay in one process by default)."""
+        o = self.parse_options(request.options)
+        if o["units"] != "full":
+            return None
+        cases = 2 if o["control"] else 1
+        eager, compiled, compile_s = self.unit.run_costs(params, self._unit_request(params, request, o, cases))
+        w = min(request.duration_s, o["calibration_s"]) if o["calibrate"] and params.preset == "paper" else 0.0
+        scale = 1.0 + w / request.duration_s
+        return eager * scale, compiled * scale, compile_s
+
+    @staticmethod
+    def part_options(options: dict, first: bool) -> dict:
+        """A part of a run split by member (:mod:`ngvu_torch.workers`): only the first writes the VTK series."""
+        return options if first else {**options, "vtk_dir": None}
+
+    @staticmethod
+    def join_run_attrs(parts: list[dict]) -> dict:
+        """The run attributes of a run split by member: the calibration ranges over every part, the arterial
+        facts of every part in member order, the slowest part's time per phase, and the number of parts."""
+        import json
+
+        infos = [json.loads(p["coupled"]) for p in parts]
+        info = dict(infos[0])
+        for key in ("calibration_factor_range", "calibration_mean_ca_astro_uM"):
+            if key in info:
+                info[key] = [min(i[key][0] for i in infos), max(i[key][1] for i in infos)]
+        for key in ("arterial_beats", "arterial_status"):
+            if key in info:
+                info[key] = [v for i in infos for v in i[key]]
+        info["timing_s"] = {k: max(i["timing_s"].get(k, 0.0) for i in infos) for k in info.get("timing_s", {})}
+        info["workers"] = len(parts)
+        return {**parts[0], "coupled": json.dumps(info, sort_keys=True, default=str)}
+
     def resolved_options(self, params, request) -> dict:
         o = self.parse_options(request.options)
         out = {k: v for k, v in o.items() if k != "stimulus"}

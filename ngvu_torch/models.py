@@ -69,6 +69,7 @@ class RunResult:
     status: torch.Tensor
     extra: dict = field(default_factory=dict)  # driver.extras(state): name -> (dims, data, units, long_name)
     extra_coords: dict = field(default_factory=dict)  # coords of the extras' own dims
+    attrs: dict = field(default_factory=dict)  # driver.run_attrs(): facts of the run for the dataset attributes
 
 
 class Driver(Protocol):

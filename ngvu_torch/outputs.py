@@ -76,7 +76,7 @@ def run_dataset(driver, params, request, result, extra_attrs: dict | None = None
                           else dict(request.options))}
     if hasattr(driver, "dt_ms"):
         config["dt_ms"] = driver.dt_ms(params, request)
-    attrs = {**(driver.run_attrs() if hasattr(driver, "run_attrs") else {}), "model": driver.name, "preset": params.preset,
+    attrs = {**result.attrs, "model": driver.name, "preset": params.preset,
              "parameters": json.dumps(params.resolved(), sort_keys=True),
              "config": json.dumps(config, sort_keys=True, default=str), **(extra_attrs or {})}
     return dataset(variables, status=result.status, coords=coords, attrs=attrs)

@@ -80,7 +80,8 @@ def run(driver, params, request: RunRequest) -> RunResult:
     t = torch.arange(1, n_rec + 1, dtype=torch.float64) * dt_rec_s
     extra, extra_coords = driver.extras(state) if hasattr(driver, "extras") else ({}, {})
     return RunResult(time_s=t, variables={n: rec[n] for n in request.record}, status=driver.status(state),
-                     extra=extra, extra_coords=extra_coords)
+                     extra=extra, extra_coords=extra_coords,
+                     attrs=driver.run_attrs() if hasattr(driver, "run_attrs") else {})
 
 
 def resolve_compile(value, driver, params, request: RunRequest) -> bool:

@@ -1,10 +1,12 @@
-"""Every core: a run's members split across worker processes (``--workers`` of ``ngvu cell``; the ensemble
-runner uses its dask path, :mod:`ngvu_torch.ensemble.distributed`).
+"""Every core: a run's members split across worker processes (``--workers`` of ``ngvu cell`` and ``ngvu run``;
+the ensemble runner uses its dask path, :mod:`ngvu_torch.ensemble.distributed`).
 
 The members of a request are cut into contiguous parts, one per worker; each part is a request of its own
 (its global member ids, its rows of the per-member and per-unit parameters and inputs) that a spawned
 process records with :func:`ngvu_torch.simulation.run`, padded to 64 columns and stepping on one thread
-like any run, and the parts are joined along ``member``. Random numbers depend on (seed, global member id,
+like any run, and the parts are joined along ``member`` (the records, the driver's extras and, through
+``driver.join_run_attrs``, its run attributes; ``driver.part_options`` may change a part's options, e.g. so
+that one part writes the VTK series). Random numbers depend on (seed, global member id,
 unit, step, stream) only, so the joined result equals the one-process run bitwise (same device and dtype,
 same compile choice, which the caller resolves once for the whole run).
 
@@ -20,6 +22,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 
+import numpy as np
 import torch
 
 from .errors import ConfigError
@@ -88,24 +91,41 @@ def run_split(driver, params, request, workers: int) -> RunResult:
     parts = split(request.members, workers)
     if len(parts) < 2:
         return run(driver, params, request)
-    if getattr(driver, "extras", None) is not None:
-        raise ConfigError(f"workers = {workers}: model {driver.name} records extras that cannot be split by member; "
-                          "allowed: 1")
-    requests = [part_request(request, sl, request.progress and i == 0) for i, sl in enumerate(parts)]
+    part_options = getattr(driver, "part_options", lambda options, first: options)  # e.g. one VTK writer
+    requests = [replace(part_request(request, sl, request.progress and i == 0),
+                        options=part_options(request.options, i == 0)) for i, sl in enumerate(parts)]
     with ProcessPoolExecutor(len(parts), mp_context=multiprocessing.get_context("spawn")) as pool:
         results = list(pool.map(_run_part, [driver.name] * len(parts), [params] * len(parts), requests))
+    join_attrs = getattr(driver, "join_run_attrs", lambda attrs: attrs[0])
     return RunResult(time_s=results[0].time_s,
                      variables={n: torch.cat([r.variables[n] for r in results]) for n in results[0].variables},
-                     status=torch.cat([r.status for r in results]))
+                     status=torch.cat([r.status for r in results]), extra=join_extras([r.extra for r in results]),
+                     extra_coords=results[0].extra_coords, attrs=join_attrs([r.attrs for r in results]))
+
+
+def join_extras(parts: list[dict]) -> dict:
+    """The parts' extras (``name -> (dims, data, units, long_name)``, dims starting with ``member``) joined along
+    ``member``; their own coordinates (``unit_time``, ``vessel``, ...) are the same in every part."""
+    out = {}
+    for name, (dims, data, units, long_name) in parts[0].items():
+        if dims[0] != "member":
+            raise ValueError(f"extra {name!r} has dims {dims}: cannot be joined by member")
+        values = [p[name][1] for p in parts]
+        joined = torch.cat(values) if isinstance(data, torch.Tensor) else np.concatenate(values)
+        out[name] = (dims, joined, units, long_name)
+    return out
 
 
 def expected_run_s(driver, params, request) -> float | None:
     """Expected one-process run time (s) of ``request`` on the path it takes (compiled or eager), from the
-    driver's measured costs (``run_costs``); None for a driver without them."""
+    driver's measured costs (``run_costs``); None for a driver without them (or that returns None)."""
     costs = getattr(driver, "run_costs", None)
     if costs is None:
         return None
-    eager, compiled, compile_s = costs(params, request)
+    expected = costs(params, request)
+    if expected is None:
+        return None
+    eager, compiled, compile_s = expected
     return compile_s + compiled if request.compile else eager
 
 

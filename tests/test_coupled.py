@@ -24,6 +24,7 @@ from ngvu_torch.models import get_model
 from ngvu_torch.params import load_params
 
 LONG = os.environ.get("NGVU_LONG") == "1"
+COUPLING_TOL = {"radius": 0.02, "flow": 0.05}  # T = 1 s against T = 0.25 s, paper preset over 20 s
 SMALL = dict(n_segments=12, n_boundary=4, n_loops=1, through_vessel=False)
 FAST = {"inflow": "fixed", "grid": 8, "oxygen_preset": "seed"}  # the linear oxygen: fast steady solves
 
@@ -124,6 +125,30 @@ def test_feedback_acts(net):
     assert float(q2[k]) > float(q1[k])
 
 
+def test_members_split_across_workers_equal_one_process(net):
+    """--workers: the members of a coupled run split across 2 processes (seed vascular units with a sampled
+    wall parameter: no rest to find) give bitwise the records of one process; the run attributes join the parts. The extras (the representative unit, the arterial beat)
+    are joined by member: join_extras on records of both kinds (torch and numpy)."""
+    from ngvu_torch.workers import join_extras
+
+    kw = dict(network=net, preset="seed", members=2, duration_s=0.05, record=["radius", "flow", "po2_vessel"],
+              compile=False,
+              options=FAST | {"units": "vascular", "coupling_dt_s": 0.05, "oxygen_dt_s": 0.05},
+              per_member={"wall.E_act": torch.tensor([2.0e5, 2.6e5], dtype=torch.float64)})  # members differ
+    one, two = (ngvu.simulate("coupled", workers=w, **kw) for w in (1, 2))
+    assert sorted(one.data_vars) == sorted(two.data_vars)
+    for name in one.data_vars:
+        assert np.array_equal(one[name].values, two[name].values, equal_nan=True), name
+    info1, info2 = json.loads(one.attrs["coupled"]), json.loads(two.attrs["coupled"])
+    assert info2.pop("workers") == 2 and "workers" not in info1
+    assert {k: v for k, v in info2.items() if k != "timing_s"} == {k: v for k, v in info1.items() if k != "timing_s"}
+    parts = [{"unit_radius": (("member", "unit_time"), torch.full((m, 3), float(m)), "um", "radius"),
+              "arterial_flow": (("member", "vessel", "sample"), np.full((m, 2, 4), m), "cm^3/s", "flow")}
+             for m in (2, 1)]
+    joined = join_extras(parts)
+    assert joined["unit_radius"][1].tolist() == [[2.0] * 3, [2.0] * 3, [1.0] * 3]
+    assert joined["arterial_flow"][1].shape == (3, 2, 4) and joined["arterial_flow"][2] == "cm^3/s"
+
 def test_seed_one_way_radii_equal_ngvu_cell(net):
     """The authors' pipeline: seed units on their default inputs give bitwise the radii of ngvu cell --network."""
     ds = ngvu.simulate("coupled", preset="seed", network=net, duration_s=0.05, record=["radius"],
@@ -204,6 +229,68 @@ def test_coupled_long_baseline_consistency():
     assert float(abs(rel - 1).max()) < 0.02
     assert float(ds.unit_radius.std()) > 0.01 * float(ds.unit_radius.mean())  # the fluctuations are kept
 
+
+
+@pytest.mark.skipif(not LONG, reason="full NGVU units, three runs of 20 s (about 10 min of one core); run with "
+                    "NGVU_LONG=1 -k coupled_long")
+def test_coupled_long_coupling_convergence():
+    """Paper preset, 50 units, 20 s, two-way at T = 1, 0.5 and 0.25 s (the same random streams, the same
+    oxygen step): the radius and flow of every segment at the common 1-s records differ by no more than
+    COUPLING_TOL between T = 1 s and T = 0.25 s, and the difference shrinks as T does (the lag of the held
+    inputs is the only difference; the synapse paths are the same)."""
+    runs = {T: ngvu.simulate("coupled", duration_s=20.0, record=["radius", "flow"], compile=True,
+                             options={"inflow": "fixed", "grid": 16, "coupling_dt_s": T, "oxygen_dt_s": 0.05,
+                                      "trace_s": 0.0})
+            for T in (1.0, 0.5, 0.25)}
+    common = runs[1.0].time.values
+    diff = {}
+    for T in (1.0, 0.5):
+        a, b = runs[T].sel(time=common), runs[0.25].sel(time=common)
+        diff[T] = {v: float((abs(a[v] - b[v]) / abs(b[v])).max()) for v in ("radius", "flow")}
+    print("coupling convergence against T = 0.25 s (max relative difference):", diff)
+    for v, tol in COUPLING_TOL.items():
+        assert diff[1.0][v] < tol, (v, diff)
+        assert diff[0.5][v] <= diff[1.0][v], (v, diff)
+
+
+@pytest.mark.skipif(not LONG, reason="full NGVU units with a paired control over 12 s (about 15 min of one core); "
+                    "run with NGVU_LONG=1 -k coupled_long")
+def test_coupled_long_hyperemia():
+    """Functional hyperemia (paper preset, 50 units, two-way, fixed inflow): a 20-Hz Glu train from 4 to 6 s
+    on the segments in a sphere of 40 um around the box centre, against the paired control (same streams, no
+    stimulus). NGVU_KEEP=DIR keeps the run as DIR/hyperemia.zarr."""
+    ds = ngvu.simulate("coupled", duration_s=12.0, compile=True,
+                       record=["radius", "flow", "po2_tissue_wall", "po2_tissue_mean"],
+                       options={"inflow": "fixed", "grid": 16, "coupling_dt_s": 0.5, "trace_s": 0.0,
+                                "stimulus": "sphere=75,80,70,40;rate_hz=20;start_s=4;duration_s=2",
+                                "control": True})
+    if os.environ.get("NGVU_KEEP"):
+        from ngvu_torch.outputs import write_dataset
+        write_dataset(ds, os.path.join(os.environ["NGVU_KEEP"], "hyperemia.zarr"))
+    check_hyperemia(ds, start_s=4.0)
+
+
+def check_hyperemia(ds, start_s: float) -> dict:
+    """The activated segments dilate, carry more flow and the tissue pO2 next to them rises, against the
+    control, in the response after the train (the astrocytic Ca wave and the SR uptake take seconds: the
+    measured dilation peaks ~4.5 s after the train); before it the cases differ by less than 1 % of the
+    peak (the activated units' train replaces their background pulse at t = 0).
+    The flow gain is far below R^4 scaling: the inflow is fixed and a dilated capillary draws flow only
+    from its parallel paths."""
+    from ngvu_torch.figures import hyperemia
+
+    assert int(ds.activated.sum()) >= 1
+    h = hyperemia(ds).isel(member=0)
+    before, after = h.sel(time=slice(None, start_s)), h.sel(time=slice(start_s + 0.5, None))
+    peak = {v: float(after[v].max()) for v in after}
+    print("hyperemia: before the train max |difference|", {v: float(abs(before[v]).max()) for v in before},
+          "after it, peak", peak, "mean", {v: float(after[v].mean()) for v in after})
+    for v in ("dilation", "flow_increase"):  # before: only the background pulse at t = 0 that the train replaces
+        assert float(abs(before[v]).max()) < 0.01 * peak[v], v
+    assert peak["dilation"] > 1.5 and float(after.dilation.mean()) > 0.5  # %
+    assert peak["flow_increase"] > 0.1 and float(after.flow_increase.mean()) > 0.0  # %
+    assert peak["po2_change"] > 0.02 and float(after.po2_change.mean()) > 0.0  # mmHg
+    return peak
 
 ENSEMBLE = """
 model = "coupled"

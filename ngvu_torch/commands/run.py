@@ -19,6 +19,7 @@ from ..integrate import status as st
 from ..outputs import prepare_output, write_dataset
 from ..params.loader import parse_overrides
 from ..simulation import simulate
+from ..workers import check_workers
 
 HELP = "coupled 3D-1D-0D model: arterial inflow, capillary flow and oxygen, one NGVU unit per segment (zarr)"
 MAX_MEMBERS = 4096
@@ -62,6 +63,8 @@ def add_arguments(p) -> None:
                    help="oxygen transport (default: the run's --preset; docs/micro.md)")
     p.add_argument("--dt", type=float, help="synapse step in ms (default: paper 0.02, seed 0.01)")
     p.add_argument("--compile", choices=("auto", "yes", "no"), default="auto", help="torch.compile the unit step")
+    p.add_argument("--workers", type=int, help="processes the members are split across, 1 ... the cores (default: "
+                   "every core, at most one per member, where the run is long enough to pay for starting them)")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu)")
     p.add_argument("--dtype", default="float64", help=f"{' | '.join(DTYPES)} (default float64)")
     p.add_argument("--out", default="ngvu_run.zarr", help="output store PATH.zarr (default ngvu_run.zarr)")
@@ -105,11 +108,12 @@ def run(args) -> int:
         raise ConfigError(f"--duration {args.duration}: must be > 0 s")
     parse_dtype(args.dtype, "--dtype")
     parse_device(args.device, "--device")
+    workers = "auto" if args.workers is None else check_workers(args.workers)
     out = prepare_output(args.out, args.overwrite)
     ds = simulate("coupled", preset=args.preset, members=args.members, duration_s=args.duration,
                   record=record(args), overrides=parse_overrides(args.set), seed=args.seed, dtype=args.dtype,
                   device=args.device, compile=args.compile, progress=not args.no_progress, options=options(args),
-                  dt_ms=args.dt)
+                  dt_ms=args.dt, workers=workers)
     config = {"command": "run", **{k: v for k, v in vars(args).items() if not k.startswith("_")}}
     write_dataset(ds, out, config, overwrite=args.overwrite)
     print(summary_line(out, ds, args))
