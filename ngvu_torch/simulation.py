@@ -14,6 +14,7 @@ position, bitwise.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -62,10 +63,12 @@ def run(driver, params, request: RunRequest) -> RunResult:
     grain = driver.grain_ms(params, request)
     n_rec = record_grid(request.duration_s, request.record_dt_ms, grain, getattr(driver, "grain_name", "the step"))
     dt_rec_s = round(request.record_dt_ms / grain) * grain * 1e-3
-    state = driver.init(params, request)
     rec: dict[str, torch.Tensor] = {}
-    with single_thread(request.device), tqdm(total=n_rec, desc=f"{driver.name} ({params.preset})", unit=getattr(driver, "record_unit", "record"),
-                                             disable=not request.progress, mininterval=0.5, leave=False) as bar:
+    with single_thread(request.device), contextlib.ExitStack() as stack:  # init too: calibrations step the units
+        state = driver.init(params, request)
+        bar = stack.enter_context(tqdm(total=n_rec, desc=f"{driver.name} ({params.preset})", mininterval=0.5,
+                                       unit=getattr(driver, "record_unit", "record"), disable=not request.progress,
+                                       leave=False))
         for r in range(n_rec):
             if r == 0 and request.compile:  # the first interval traces and compiles (or loads the cache)
                 bar.set_postfix_str("compiling (first interval)")
