@@ -24,7 +24,8 @@ from ngvu_torch.models import get_model
 from ngvu_torch.params import load_params
 
 LONG = os.environ.get("NGVU_LONG") == "1"
-COUPLING_TOL = {"radius": 0.02, "flow": 0.05}  # T = 1 s against T = 0.25 s, paper preset over 20 s
+# T = 1 s against T = 0.25 s, paper preset over 20 s: the stated bound (no complete run of the check yet)
+COUPLING_TOL = {"radius": 0.02, "flow": 0.05}
 SMALL = dict(n_segments=12, n_boundary=4, n_loops=1, through_vessel=False)
 FAST = {"inflow": "fixed", "grid": 8, "oxygen_preset": "seed"}  # the linear oxygen: fast steady solves
 
@@ -231,8 +232,8 @@ def test_coupled_long_baseline_consistency():
 
 
 
-@pytest.mark.skipif(not LONG, reason="full NGVU units, three runs of 20 s (about 10 min of one core); run with "
-                    "NGVU_LONG=1 -k coupled_long")
+@pytest.mark.skipif(not LONG, reason="full NGVU units, three runs of 20 s (15-20 min each on the 2-core CPU with "
+                    "another job running); run with NGVU_LONG=1 -k coupled_long")
 def test_coupled_long_coupling_convergence():
     """Paper preset, 50 units, 20 s, two-way at T = 1, 0.5 and 0.25 s (the same random streams, the same
     oxygen step): the radius and flow of every segment at the common 1-s records differ by no more than
