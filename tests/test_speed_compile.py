@@ -22,15 +22,18 @@ from ngvu_torch.params import load_params
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
-def _request(members: int, duration_s: float, dt_ms=None) -> RunRequest:
+FIXED = {"stepping": "fixed"}
+
+
+def _request(members: int, duration_s: float, dt_ms=None, options=None) -> RunRequest:
     return RunRequest(member_ids=torch.arange(members), n_units=1, duration_s=duration_s, record=(),
-                      record_dt_ms=50.0, dt_ms=dt_ms)
+                      record_dt_ms=50.0, dt_ms=dt_ms, options=dict(FIXED if options is None else options))
 
 
 @pytest.mark.parametrize("duration_s, members, compiles", [
     (0.05, 1, False),  # one window: ~12 s eager against ~100 s of cold compile
     (0.3, 1, False),
-    (1.0, 1, True),  # the default `ngvu cell`: 250 s eager, ~110 s compiled with its compile
+    (1.0, 1, True),  # the default `ngvu cell` at the fixed step: 250 s eager, ~110 s compiled with its compile
     (0.5, 1024, True),
     (3.0, 50, True),
 ])
@@ -43,6 +46,26 @@ def test_auto_compiles_the_unit_when_the_eager_time_exceeds_the_compile_time(dur
     # the default 1-s run: about 250 s eager (issue 15 measured 253 s), about a minute and a half to compile
     if (duration_s, members) == (1.0, 1):
         assert 200 < eager < 300 and 60 < compile_s < 150 and compiled < 20
+
+
+@pytest.mark.parametrize("duration_s, members, compiles", [
+    (1.0, 1, False),  # the default `ngvu cell`, paced: ~40 s eager against a 4-min cold compile
+    (3.0, 1, False),
+    (60.0, 50, True),  # the paper case of issue 15
+    (0.5, 1024, True),
+])
+def test_auto_rule_of_the_paced_step(duration_s, members, compiles):
+    m = UnitModel()
+    ps = load_params(m.submodels, "paper")
+    req = _request(members, duration_s, options={})  # paper's default: paced
+    eager, compiled, compile_s = m.run_costs(ps, req)
+    assert m.auto_compile(ps, req) is compiles
+    if (duration_s, members) == (1.0, 1):  # measured: 36 s eager for the synapse (docs/synapse.md)
+        assert 30 < eager < 60 and compile_s > 200
+    fixed_eager, fixed_compiled, _ = m.run_costs(ps, _request(members, duration_s))
+    assert compiled < fixed_compiled / 3  # measured: x4.9 at 50 units
+    if members == 1:
+        assert eager < fixed_eager / 5  # one column: ~1.6 steps per ms against 50
 
 
 def test_auto_rule_follows_the_step_count_and_the_batch():

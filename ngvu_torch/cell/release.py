@@ -79,18 +79,59 @@ def sensor_step(x, c, u, dt, R: dict, linear: bool):
     return x - back.to(x.dtype) + forward.to(x.dtype)
 
 
+def sensor_clock(x, c, u, R: dict):
+    """Waiting time (ms) of a sensor in state ``x`` until its next transition at frozen Ca ``c`` (nM), drawn from
+    one uniform ``u``: ``-ln(u) / (f + b)`` with the rates of :func:`sensor_rates` (exponential, exact for the
+    continuous-time chain; ``inf`` where no transition leaves ``x``)."""
+    fwd, bwd = sensor_rates(x, c, R["kon"], R["koff"], R["gamma"], R["delta"])
+    tot = fwd + bwd
+    return torch.where(tot > 0, -torch.log(u) / torch.where(tot > 0, tot, 1.0), torch.inf)
+
+
+def sensor_move(x, c, u, R: dict):
+    """The next state of a sensor in state ``x`` at a transition: back with probability ``b / (f + b)``, else
+    forward, from one uniform ``u``."""
+    fwd, bwd = sensor_rates(x, c, R["kon"], R["koff"], R["gamma"], R["delta"])
+    return x + torch.where(u * (fwd + bwd) < bwd, -1.0, 1.0).to(x.dtype)
+
+
+def sensor_path(x, c, draws, R: dict):
+    """The next ``len(draws)`` transitions of a sensor in state ``x`` at frozen Ca ``c``: ``(states, times)``,
+    ``states[i]`` the state after the i-th transition (``states[0] = x``) and ``times[i]`` the time (ms) of
+    transition i + 1 from now; ``draws`` holds one uniform pair (clock, direction) per transition
+    (:func:`sensor_clock`, :func:`sensor_move`). Exact (the Gillespie path of the chain) up to the last
+    transition time: a step that ends by then knows the sensor's state at its end."""
+    states, times, t = [x], [], torch.zeros_like(c)
+    for u_clock, u_dir in draws:
+        t = t + sensor_clock(states[-1], c, u_clock, R)
+        states.append(sensor_move(states[-1], c, u_dir, R))
+        times.append(t)
+    return states, times
+
+
+def sensor_at(states, times, dt):
+    """The state at ``dt`` (ms) of a :func:`sensor_path` with ``dt`` at most its last transition time."""
+    x = states[0]
+    for s, t in zip(states[1:], times):
+        x = torch.where(t <= dt, s, x)
+    return x
+
+
 def spontaneous_mean(c, R: dict, dt, authors_step: bool):
     """Poisson mean of spontaneous events in one step (``authors_step``: per authors' step, whatever dt)."""
     rate = R["a3"] / (1.0 + torch.exp((R["a1"] - c) / R["a2"]))
     return rate * (AUTHORS_DT_MS if authors_step else dt)
 
 
-def release_events(s, c, v, dt, u_x1, u_x2, u_pois, R: dict, authors_step: bool, v_thresh):
+def release_events(s, c, v, dt, u_x1, u_x2, u_pois, R: dict, authors_step: bool, v_thresh, sensors=None):
     """One step of the discrete release machinery.
 
     Returns ``(x1, x2, t_since, f_r, jump, n_vesicles)``: new sensor states, the refractory clock at
     the step end, the rate f_r (1/ms) to hold over this step (``authors_step``: the ``seed_step`` law),
-    the fraction of R moved to E at once (``rate`` law) and the number of vesicles released. The authors' clock is
+    the fraction of R moved to E at once (``rate`` law) and the number of vesicles released. ``sensors`` (``rate``
+    law): the sensor states at the step end, already moved (the event-paced step, :func:`sensor_move`), instead
+    of :func:`sensor_step` from ``u_x1``, ``u_x2``; a vesicle fuses in state 7 where the refractory period is
+    over at the step start. The authors' clock is
     ``|t - t_last| > t_refr``; ``t_since = t - t_last`` keeps their initial values (t_last = 1000 ms
     for Glu, 0 for GABA) without storing absolute times.
     """
@@ -110,8 +151,11 @@ def release_events(s, c, v, dt, u_x1, u_x2, u_pois, R: dict, authors_step: bool,
         f_r = n * R["f_single"]
         jump = torch.zeros_like(c)
     else:
-        x1 = sensor_step(s.x1, c, u_x1, dt, R, linear=False)
-        x2 = sensor_step(s.x2, c, u_x2, dt, R, linear=False)
+        if sensors is not None:
+            x1, x2 = sensors
+        else:
+            x1 = sensor_step(s.x1, c, u_x1, dt, R, linear=False)
+            x2 = sensor_step(s.x2, c, u_x2, dt, R, linear=False)
         fuse1 = refractory_over & (x1 == 7.0)
         fuse2 = refractory_over & (x2 == 7.0)
         evoked = fuse1.to(c.dtype) + fuse2.to(c.dtype)

@@ -34,6 +34,13 @@ from . import astrocyte, gliotransmission, neuron, postsynaptic, release, stimul
 
 SUBMODELS = ("neuron", "release", "postsynaptic", "astrocyte", "gliotransmission", "stimulus")
 N_STREAMS = 8  # glu x1, x2, poisson; gaba x1, x2, poisson; IP3R noise a, b
+# paced: streams 2 and 5 the Poisson counts, 6-7 the IP3R noise as above; per sensor SENSOR_JUMPS streams of
+# (clock, direction) pairs for its next transitions: _SENSOR_DRAWS[j] holds the streams of transition j + 1 of the
+# four sensors (the first: the fixed step's sensor streams 0, 1, 3, 4)
+SENSOR_JUMPS = 4  # transitions of a sensor a paced step may hold; a step ends at the last one at the latest
+_SENSORS = (("glu", "x1"), ("glu", "x2"), ("gaba", "x1"), ("gaba", "x2"))
+_SENSOR_DRAWS = ((0, 1, 3, 4),) + tuple(tuple(8 + 4 * j + i for i in range(4)) for j in range(SENSOR_JUMPS - 1))
+N_STREAMS_PACED = 8 + 4 * (SENSOR_JUMPS - 1)
 
 SCHEMA = StateSchema(
     prefixed("glu_", neuron.STATES + release.STATES)
@@ -71,6 +78,13 @@ class PostsynapticForm(StrEnum):
     AUTHORS_CODED = "seed_coded"  # authors' code: bouton voltages and the GABA bouton's Na gate m
 
 
+class Stepping(StrEnum):
+    """How the synapse steps (:class:`Pace`, :mod:`ngvu_torch.integrate.paced`)."""
+
+    FIXED = "fixed"  # every step dt (0.02 ms paper, 0.01 ms seed)
+    PACED = "paced"  # paper: per column as long as its state allows, between dt and pace_dt_max_ms
+
+
 @dataclass(frozen=True)
 class SynapseOptions:
     """Structural choices that distinguish the presets (docs/synapse.md lists each difference).
@@ -86,7 +100,10 @@ class SynapseOptions:
     postsynaptic: PostsynapticForm = PostsynapticForm.RECEPTOR
     noise: bool = True  # IP3R Langevin noise
     events: bool = True  # stochastic sensors and spontaneous release
-    default_dt_ms: float = 0.02  # ms, the step when the run names none
+    default_dt_ms: float = 0.02  # ms, the step when the run names none (paced: the finest step)
+    stepping: Stepping = Stepping.FIXED
+    pace_tol: float = 0.02  # paced: the largest change of a state per step, relative to |x| + its floor
+    pace_dt_max_ms: float = 1.0  # ms, paced: the longest step
 
     def __post_init__(self):
         for name, kind in _OPTION_KINDS.items():
@@ -97,7 +114,7 @@ class SynapseOptions:
             elif kind is float:
                 if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
                         math.isfinite(value) and value > 0):
-                    raise ConfigError(f"synapse option {name} = {value!r}; allowed: a finite number > 0 (ms)")
+                    raise ConfigError(f"synapse option {name} = {value!r}; allowed: a finite number > 0")
                 object.__setattr__(self, name, float(value))
             else:
                 try:
@@ -105,6 +122,11 @@ class SynapseOptions:
                 except (ValueError, TypeError):
                     raise ConfigError(f"synapse option {name} = {value!r}; allowed: "
                                       f"{', '.join(m.value for m in kind)}") from None
+        if self.stepping is Stepping.PACED and self.release_law is ReleaseLaw.AUTHORS_STEP:
+            raise ConfigError("synapse option stepping = 'paced' with release_law = 'seed_step': the authors' "
+                              "per-step release law depends on the step by design; allowed: stepping = 'fixed'")
+        if self.pace_tol >= 1.0:
+            raise ConfigError(f"synapse option pace_tol = {self.pace_tol!r}; allowed: (0, 1)")
 
     @property
     def authors_code(self) -> bool:
@@ -115,8 +137,40 @@ class SynapseOptions:
 
 _OPTION_KINDS = get_type_hints(SynapseOptions)  # option name -> its enum, bool or float
 
+# The floor of each state's scale in the step rule, by unit: a state may change per step by pace_tol (|x| + floor).
+PACE_FLOORS = {"mV": 10.0, "1": 0.1, "nM": 100.0, "mM": 0.01}
+
+
+@dataclass(frozen=True)
+class Pace:
+    """The step rule of ``stepping = paced``: per column, the longest step over which no continuous state is
+    expected to change by more than ``tol (|x| + floor)`` at its step-start rate,
+
+        dt = clamp(min_i tol (|x_i| + floor_i) / |a_i - b_i x_i|, dt_min, dt_max),
+
+    (:data:`PACE_FLOORS` by unit), then cut at the step budget (window end, stimulus edges, refractory end).
+    It is the rate-limited step of Qu & Garfinkel (1999, IEEE Trans Biomed Eng 46:1166) for every state
+    rather than V alone: during a spike or a release transient the fine step ``dt_min`` (the fixed step of
+    the preset) holds, between events the step grows to ``dt_max``."""
+
+    tol: float
+    dt_min_ms: float
+    dt_max_ms: float
+
+    def dt(self, y, terms: dict, budget):
+        """The step (ms) of every column ``[batch]`` from its state ``y`` and drift ``terms`` (row -> (a, b)),
+        at most ``budget``."""
+        limit = torch.full_like(y[0], self.dt_max_ms)
+        for i, var in enumerate(SCHEMA.vars):
+            if var.name in terms:
+                a, b = terms[var.name]
+                rate = (a - b * y[i]).abs()
+                scale = self.tol * (y[i].abs() + PACE_FLOORS[var.units])
+                limit = torch.minimum(limit, scale / rate.clamp(min=1e-300))
+        return torch.minimum(limit.clamp(min=self.dt_min_ms), budget.to(y.dtype))
+
 PRESET_OPTIONS = {
-    "paper": SynapseOptions(),
+    "paper": SynapseOptions(stepping=Stepping.PACED),
     "seed": SynapseOptions(ReleaseLaw.AUTHORS_STEP, BoutonIP3Drive.CLEFT, NoiseForm.AUTHORS_ABS,
                            PostsynapticForm.AUTHORS_CODED, default_dt_ms=release.AUTHORS_DT_MS),
 }
@@ -182,6 +236,18 @@ _STEPPERS: dict = {}  # (options, dt, parameter names, compile) -> Stepper
 EAGER_STEP = StepCost(fixed=4.8e-3, per_column=2.8e-6)  # ~400 small ops, Python dispatch-bound
 COMPILED_STEP = StepCost(fixed=4e-5, per_column=1.5e-6)  # one C++ while_loop per interval
 COMPILE_S = 60.0  # s: trace, lowering and C++ build of the interval loop, cold cache
+# stepping = paced (this 2-core CPU, nothing else running, paper, float64): a 1-s run took 36 s eager at 1 unit,
+# 187 s eager and 1.72 s compiled at 50 units (width 64), after a cold compile of 250 s. The batch steps until
+# its slowest column is through, so the steps per ms grow with the columns, up to the fixed step's 50.
+PACED_EAGER_STEP = StepCost(fixed=0.025, per_column=4e-6)  # one paced step: ~1000 small ops
+PACED_COMPILED_STEP = StepCost(fixed=1e-5, per_column=4e-6)
+PACED_COMPILE_S = 240.0
+
+
+def paced_steps_per_ms(batch: int) -> float:
+    """Expected steps per ms of a paced batch of ``batch`` columns (1.6 at 1 column, 6.5 at 50; the measurements
+    above), at most the fixed step's 50."""
+    return min(50.0, 1.5 + 0.1 * batch)
 
 
 class Synapse:
@@ -198,6 +264,11 @@ class Synapse:
         self.param_names = tuple(k for k in params if k.split(".", 1)[0] in SUBMODELS)
         self.pidx = {n: i for i, n in enumerate(self.param_names)}
         self.idx = SCHEMA.idx
+
+    @property
+    def n_streams(self) -> int:
+        """Random streams per unit: :data:`N_STREAMS`, or :data:`N_STREAMS_PACED` (the sensors' directions)."""
+        return N_STREAMS_PACED if self.options.stepping is Stepping.PACED else N_STREAMS
 
     # ---- setup -------------------------------------------------------------------------------
     def param_table(self, batch: int, per_batch=None, dtype=torch.float64, device="cpu") -> torch.Tensor:
@@ -293,26 +364,97 @@ class Synapse:
         interval (event counts; window means for the vascular block). Columns with ``code != 0`` stay
         frozen.
         """
-        o = self.options
         P, s = self._blocks(y, p)
-        Pr = P("release")
-        new_rows = {}
-        f_r, jumps, events = {}, {}, {}
         u = rng.uniform(keys, k, y.dtype)  # [N_STREAMS, batch]
+        new_rows, f_r, jumps, events = self._events(P, s, u, dt)
+        membrane_in = self._membrane_inputs(t, P, s, y)
+        terms = self._terms(t, y, p, f_r["glu"], f_r["gaba"], (P, s), membrane_in)
+        y_out, code = self._update(y, P, s, u, terms, membrane_in, new_rows, jumps, dt, code, lo, hi)
+        ok = code == 0
+        return (y_out, code, events["glu"] * ok, events["gaba"] * ok, y_out[self.idx["astro_ca"]],
+                y_out[self.idx["glu_cleft"]])
+
+    def paced_step(self, y, p, t, k, keys, t_end, code, lo, hi, pace: Pace):
+        """One event-paced step of every column to at most ``t_end`` (ms, 0-d): ``t`` (ms, float64) and ``k``
+        (int64) are per column ``[batch]``; the step ``dt`` of each column is :meth:`Pace.dt` of its state.
+
+        The continuous states take the exponential step of :meth:`step` at that ``dt``; the discrete parts
+        keep their laws at any ``dt``. Each Ca sensor draws the path of its next :data:`SENSOR_JUMPS`
+        transitions at the step-start Ca (:func:`~ngvu_torch.cell.release.sensor_path`, the Gillespie path), the
+        step ends by the last of them at the latest, and each sensor takes its state at the step end: exact for
+        the chain with the Ca frozen over the step (the memoryless clocks are drawn afresh every step). Spontaneous release is
+        Poisson with mean lambda(c) dt; the IP3R gate takes its Euler-Maruyama increment with variance ~ dt.
+        Released vesicles move R -> E at the step end. Columns at ``t_end`` or with ``code != 0`` do not move.
+        Returns ``(y, code, t, k, events_glu, events_gaba, ca_astro dt, glu_cleft dt)``: the last two are
+        this step's contributions to the time integrals (nM ms, mM ms) of the window means.
+        """
+        P, s = self._blocks(y, p)
+        membrane_in = self._membrane_inputs(t, P, s, y)
+        terms = self._terms(t, y, p, None, None, (P, s), membrane_in)  # rate law: no held f_r
+        moving = (t < t_end) & (code == 0)
+        u = rng.uniform(keys[:N_STREAMS], k, y.dtype)  # the fixed step's streams (Poisson, noise)
+        pairs = rng.uniform_pair(keys, k, y.dtype)  # the sensors' (clock, direction) pairs
+        Pr = P("release")
+        budget = self._step_budget(t, t_end, P, s, pace)
+        if self.options.events:  # the four sensors (glu x1, x2, gaba x1, x2) as the rows of one [4, batch] block
+            R = [_transmitter(Pr, tr) for tr, _ in _SENSORS]
+            rates = {n: torch.stack([torch.as_tensor(r[n], dtype=y.dtype).expand_as(t) for r in R])
+                     for n in ("kon", "koff", "gamma", "delta")}
+            x = torch.stack([getattr(s(f"{tr}_"), name) for tr, name in _SENSORS])
+            c = torch.stack([s(f"{tr}_").c for tr, _ in _SENSORS])
+            draws = [(pairs[0][list(rows)], pairs[1][list(rows)]) for rows in _SENSOR_DRAWS]
+            path = release.sensor_path(x, c, draws, rates)
+            budget = torch.minimum(budget, path[1][-1].amin(0))
+        dt = torch.where(moving, pace.dt(y, terms, budget), 0.0).to(y.dtype)
+        sensors = None
+        if self.options.events:
+            x_end = release.sensor_at(*path, dt).unbind(0)
+            sensors = {"glu": x_end[:2], "gaba": x_end[2:]}
+        new_rows, _, jumps, events = self._events(P, s, u, dt, sensors)
+        y_new, code_new = self._update(y, P, s, u, terms, membrane_in, new_rows, jumps, dt, code, lo, hi)
+        y_out = torch.where(moving, y_new, y)
+        code = torch.where(moving, code_new, code)
+        ok = moving & (code == 0)
+        t = torch.where(moving, torch.where(dt >= t_end - t, t_end, t + dt), t)
+        return (y_out, code, t, k + moving.to(k.dtype), events["glu"] * ok, events["gaba"] * ok,
+                y_out[self.idx["astro_ca"]] * dt * ok, y_out[self.idx["glu_cleft"]] * dt * ok)
+
+    def _step_budget(self, t, t_end, P, s, pace: Pace):
+        """The longest step (ms) a column may take from ``t``: to ``t_end``, to the next edge of either
+        stimulus (:func:`~ngvu_torch.cell.stimulus.next_edge`) and, while a bouton is refractory, to the end of
+        its refractory period (at least the fine step there)."""
+        budget = t_end - t
+        for tr in ("glu", "gaba"):
+            budget = torch.minimum(budget, stimulus.next_edge(t, P("stimulus"), tr) - t)
+            t_since, t_refr = s(f"{tr}_").t_since, getattr(P("release"), f"t_refr_{tr}")
+            refractory = t_since.abs() <= t_refr
+            budget = torch.where(refractory, torch.minimum(budget, (t_refr - t_since.abs()).clamp(min=pace.dt_min_ms)),
+                                 budget)
+        return budget
+
+    def _events(self, P, s, u, dt, sensors=None):
+        """The discrete release machinery of one step (:func:`~ngvu_torch.cell.release.release_events`) for
+        both boutons: ``(new rows x1/x2/t_since, held f_r, R -> E jumps, vesicle-release indicator)``;
+        ``sensors``: per bouton the sensor states already moved (the paced step)."""
+        o, Pr = self.options, P("release")
+        new_rows, f_r, jumps, events = {}, {}, {}, {}
         for j, tr in enumerate(("glu", "gaba")):
             st = s(f"{tr}_")
-            R = _transmitter(Pr, tr)
             if o.events:
                 x1, x2, t_since, f, jump, n = release.release_events(
-                    st, st.c, st.v, dt, u[3 * j], u[3 * j + 1], u[3 * j + 2], R,
-                    o.release_law is ReleaseLaw.AUTHORS_STEP, Pr.v_thresh)
+                    st, st.c, st.v, dt, u[3 * j], u[3 * j + 1], u[3 * j + 2], _transmitter(Pr, tr),
+                    o.release_law is ReleaseLaw.AUTHORS_STEP, Pr.v_thresh, None if sensors is None else sensors[tr])
             else:
                 x1, x2, f, jump, n = st.x1, st.x2, None, None, torch.zeros_like(st.c)
                 t_since = torch.clamp(st.t_since + dt, max=release.T_SINCE_MAX)
             new_rows.update({f"{tr}_x1": x1, f"{tr}_x2": x2, f"{tr}_t_since": t_since})
-            f_r[tr], jumps[tr], events[tr] = f, jump, (n > 0).to(y.dtype)
-        membrane_in = self._membrane_inputs(t, P, s, y)
-        terms = self._terms(t, y, p, f_r["glu"], f_r["gaba"], (P, s), membrane_in)
+            f_r[tr], jumps[tr], events[tr] = f, jump, (n > 0).to(st.c.dtype)
+        return new_rows, f_r, jumps, events
+
+    def _update(self, y, P, s, u, terms, membrane_in, new_rows, jumps, dt, code, lo, hi):
+        """The continuous update, the release jumps and the IP3R noise of one step of ``dt``; then the status
+        check (a column that leaves its range keeps its step-start state and gets a code)."""
+        o = self.options
         # row by row: one stacked state per step, no stacked (a, b) intermediates
         rows = [exp_step(y[i], *terms[n], dt) if n in terms else y[i] for i, n in enumerate(SCHEMA.names)]
         # Rush-Larsen ordering: the membranes step with the gates already advanced (gates first).
@@ -337,22 +479,27 @@ class Synapse:
         y_new = torch.stack(rows)
         new_code = status.check_state(y_new, lo, hi)
         code = torch.where(code == 0, new_code, code)
-        ok = code == 0
-        y_out = torch.where(ok, y_new, y)
-        return (y_out, code, events["glu"] * ok, events["gaba"] * ok, y_out[self.idx["astro_ca"]],
-                y_out[self.idx["glu_cleft"]])
+        return torch.where(code == 0, y_new, y), code
 
     def stepper(self, dt: float, compile: bool = False):
-        """The step of ``dt`` (ms) behind a :class:`ngvu_torch.integrate.splitting.Stepper`, shared by every
-        synapse with the same options and parameter names (the step reads nothing else from ``self``), so
-        a compiled interval is compiled once per process, not once per run or ensemble chunk."""
+        """The step of ``dt`` (ms) behind a :class:`ngvu_torch.integrate.splitting.Stepper` (fixed) or a
+        :class:`ngvu_torch.integrate.paced.PacedStepper` (``stepping = paced``, ``dt`` the finest step), shared
+        by every synapse with the same options and parameter names (the step reads nothing else from ``self``),
+        so a compiled interval is compiled once per process, not once per run or ensemble chunk."""
+        from ..integrate.paced import PacedStepper
         from ..integrate.splitting import Stepper
 
         key = (self.options, dt, self.param_names, compile)
         if key not in _STEPPERS:
-            _STEPPERS[key] = Stepper(
-                lambda y, p, t, k, keys, code, lo, hi: self.step(y, p, t, k, keys, dt, code, lo, hi), dt, compile,
-                sums=STEP_SUMS)
+            if self.options.stepping is Stepping.PACED:
+                pace = Pace(self.options.pace_tol, dt, self.options.pace_dt_max_ms)
+                _STEPPERS[key] = PacedStepper(
+                    lambda y, p, t, k, keys, t_end, code, lo, hi: self.paced_step(
+                        y, p, t, k, keys, t_end, code, lo, hi, pace), dt, compile, sums=STEP_SUMS)
+            else:
+                _STEPPERS[key] = Stepper(
+                    lambda y, p, t, k, keys, code, lo, hi: self.step(y, p, t, k, keys, dt, code, lo, hi), dt,
+                    compile, sums=STEP_SUMS)
         return _STEPPERS[key]
 
     @staticmethod
@@ -441,8 +588,9 @@ def batch_columns(request, n_batch: int) -> dict[str, torch.Tensor]:
 
 @dataclass
 class SynapseState:
-    """A batch of synapses in flight: the padded ``[n_state, width]`` state and its step counter ``k``,
-    status codes, and the named sums of the last :meth:`SynapseModel.advance` (:data:`STEP_SUMS`)."""
+    """A batch of synapses in flight: the padded ``[n_state, width]`` state and its stepper's ``clock`` (fixed:
+    the step counter, int64 0-d; paced: each column's time and step counter), status codes, and the named sums
+    of the last :meth:`SynapseModel.advance` (:data:`STEP_SUMS`)."""
 
     syn: Synapse
     stepper: object
@@ -452,7 +600,7 @@ class SynapseState:
     lo: torch.Tensor
     hi: torch.Tensor
     code: torch.Tensor  # int8 [width]
-    k: torch.Tensor  # int64 0-d, steps taken
+    clock: object  # the stepper's clock (its ``start``)
     members: int
     n_units: int
     sums: dict = field(default_factory=dict)
@@ -503,9 +651,13 @@ class SynapseModel(DriverBase):
 
     def run_costs(self, params, request) -> tuple[float, float, float]:
         """Expected seconds of the run ``(eager, compiled, compile)`` from the measured :data:`EAGER_STEP`,
-        :data:`COMPILED_STEP` and :data:`COMPILE_S` (one free core, float64)."""
-        n = request.duration_s * 1e3 / self.dt_ms(params, request)
+        :data:`COMPILED_STEP` and :data:`COMPILE_S` (one free core, float64); paced: from
+        :func:`paced_steps_per_ms` and the ``PACED_*`` costs."""
         batch = request.members * request.n_units
+        if options_for(params.preset, **request.options).stepping is Stepping.PACED:
+            n = request.duration_s * 1e3 * paced_steps_per_ms(batch)
+            return n * PACED_EAGER_STEP(batch), n * PACED_COMPILED_STEP(batch), PACED_COMPILE_S
+        n = request.duration_s * 1e3 / self.dt_ms(params, request)
         return n * EAGER_STEP(batch), n * COMPILED_STEP(batch), COMPILE_S
 
     def auto_compile(self, params, request) -> bool:
@@ -523,18 +675,19 @@ class SynapseModel(DriverBase):
         p = splitting.pad_columns(syn.param_table(batch, cols, dtype=dtype, device=dev), batch)
         y = splitting.pad_columns(syn.init_state(batch, dtype=dtype, device=dev, per_batch=cols), batch)
         keys = splitting.pad_columns(
-            rng.stream_keys(request.seed, request.member_ids.to(dev), n_units, N_STREAMS), batch)
+            rng.stream_keys(request.seed, request.member_ids.to(dev), n_units, syn.n_streams), batch)
         lo, hi = SCHEMA.bounds(dtype, dev)
-        return SynapseState(syn, syn.stepper(dt, request.compile), y, p, keys, lo, hi,
-                            torch.zeros(y.shape[1], dtype=torch.int8, device=dev),
-                            torch.tensor(0, dtype=torch.int64, device=dev), members, n_units)
+        stepper = syn.stepper(dt, request.compile)
+        return SynapseState(syn, stepper, y, p, keys, lo, hi, torch.zeros(y.shape[1], dtype=torch.int8, device=dev),
+                            stepper.start(y.shape[1], dev), members, n_units)
 
     def advance(self, state: SynapseState, duration_s: float, inputs=None) -> SynapseState:
         """Step over ``duration_s`` (a multiple of the step); ``state.sums`` holds the sums of this interval."""
         self.check_inputs(inputs, state.members, state.n_units)
-        n = steps_in(duration_s, state.stepper.dt)
+        steps_in(duration_s, state.stepper.dt)
         s = state
-        s.y, s.code, s.k, s.sums = s.stepper.interval(s.y, s.code, s.k, n, s.p, s.keys, s.lo, s.hi)
+        s.y, s.code, s.clock, s.sums = s.stepper.interval(s.y, s.code, s.clock, duration_s * 1e3, s.p, s.keys,
+                                                          s.lo, s.hi)
         return s
 
     def observe(self, state: SynapseState, names) -> dict[str, torch.Tensor]:

@@ -218,8 +218,7 @@ class UnitModel(_CellDriver):
             idx = syn_mod.SCHEMA.idx
             ca, glu = s.y[idx["astro_ca"], :batch], s.y[idx["glu_cleft"], :batch]
         else:  # paper: means over the window
-            n_fast = syn_mod.steps_in(SLOW_DT_S, s.stepper.dt)
-            ca, glu = s.sums["ca_astro_sum"][:batch] / n_fast, s.sums["glu_cleft_sum"][:batch] / n_fast
+            ca, glu = (s.stepper.mean(s.sums[n][:batch], SLOW_DT_MS) for n in ("ca_astro_sum", "glu_cleft_sum"))
         return {"ca_astro": ca * 1e-3, "glu_cleft": glu}
 
     @staticmethod

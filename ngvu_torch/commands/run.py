@@ -20,6 +20,7 @@ from ..outputs import prepare_output, write_dataset
 from ..params.loader import parse_overrides
 from ..simulation import simulate
 from ..workers import check_workers
+from .synapse import add_stepping, stepping_options
 
 HELP = "coupled 3D-1D-0D model: arterial inflow, capillary flow and oxygen, one NGVU unit per segment (zarr)"
 MAX_MEMBERS = 4096
@@ -62,6 +63,7 @@ def add_arguments(p) -> None:
     p.add_argument("--oxygen-preset", choices=("paper", "seed", "secomb"),
                    help="oxygen transport (default: the run's --preset; docs/micro.md)")
     p.add_argument("--dt", type=float, help="synapse step in ms (default: paper 0.02, seed 0.01)")
+    add_stepping(p)
     p.add_argument("--compile", choices=("auto", "yes", "no"), default="auto", help="torch.compile the unit step")
     p.add_argument("--workers", type=int, help="processes the members are split across, 1 ... the cores (default: "
                    "every core, at most one per member, where the run is long enough to pay for starting them)")
@@ -82,7 +84,7 @@ def options(args) -> dict:
     opts = {"network": args.network, "coupling": args.coupling, "pulsatile": args.pulsatile, "substeps": args.substeps,
             "units": args.units, "inflow": args.inflow, "calibrate": not args.no_calibrate,
             "calibration_s": args.calibration, "grid": args.grid, "control": args.control,
-            "stimulus": parse_stimulus(args.stimulus)}
+            "stimulus": parse_stimulus(args.stimulus)} | stepping_options(args)
     if args.oxygen_preset is not None:
         opts["oxygen_preset"] = args.oxygen_preset
     if args.coupling_dt is not None:

@@ -62,6 +62,16 @@ def uniform(keys: torch.Tensor, step: torch.Tensor, dtype) -> torch.Tensor:
     return u.clamp(min=torch.finfo(dtype).tiny, max=1.0 - torch.finfo(dtype).eps)
 
 
+def uniform_pair(keys: torch.Tensor, step: torch.Tensor, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two independent uniforms in (0, 1) at 2^-32 resolution for ``keys`` at ``step``, one from each 32-bit word
+    of the hash that :func:`uniform` combines into one (the same cost as one :func:`uniform`)."""
+    lo = step & _M32
+    hi = (step >> 32) & _M32
+    h1 = mix32(keys ^ mix32(lo ^ _GOLDEN) ^ hi)
+    h2 = mix32(h1 ^ _C2)
+    return tuple((h.to(dtype) + 0.5) * (2.0**-32) for h in (h1, h2))
+
+
 def box_muller(u1: torch.Tensor, u2: torch.Tensor) -> torch.Tensor:
     """Standard normals from two independent uniforms."""
     return torch.sqrt(-2.0 * torch.log(u1)) * torch.cos((2.0 * math.pi) * u2)

@@ -82,12 +82,22 @@ class Stepper:
             y, code, acc, k = body(y, code, acc, k)
         return y, code, acc, k
 
-    def interval(self, y, code, k, n_steps: int, p, keys, lo, hi):
-        """``n_steps`` steps from step counter ``k`` (int64 0-d): ``(y, code, k, sums)`` with ``sums`` the
-        named step outputs summed over the interval, each ``[batch]``."""
+    @staticmethod
+    def start(width: int, device) -> torch.Tensor:
+        """The clock of a fresh batch: the step counter (int64 0-d)."""
+        return torch.tensor(0, dtype=torch.int64, device=device)
+
+    def interval(self, y, code, k, duration_ms: float, p, keys, lo, hi):
+        """The steps of ``duration_ms`` (a whole number of ``dt``) from step counter ``k`` (int64 0-d):
+        ``(y, code, k, sums)`` with ``sums`` the named step outputs summed over the interval, each ``[batch]``."""
+        n_steps = round(duration_ms / self.dt)
         acc = torch.zeros(len(self.sums), y.shape[1], dtype=y.dtype, device=y.device)
         y, code, acc, k = self.advance(y, code, acc, k, k + n_steps, p, keys, lo, hi)
         return y, code, k, dict(zip(self.sums, acc.unbind(0)))
+
+    def mean(self, total: torch.Tensor, duration_ms: float) -> torch.Tensor:
+        """The mean over an interval of ``duration_ms`` from the sum of a value over its steps."""
+        return total / round(duration_ms / self.dt)
 
 
 def run(stepper: Stepper, y, p, keys, *, n_steps: int, record_every: int, observe, lo, hi, n_counts: int,
