@@ -237,17 +237,25 @@ EAGER_STEP = StepCost(fixed=4.8e-3, per_column=2.8e-6)  # ~400 small ops, Python
 COMPILED_STEP = StepCost(fixed=4e-5, per_column=1.5e-6)  # one C++ while_loop per interval
 COMPILE_S = 60.0  # s: trace, lowering and C++ build of the interval loop, cold cache
 # stepping = paced (this 2-core CPU, nothing else running, paper, float64): a 1-s run took 36 s eager at 1 unit,
-# 187 s eager and 1.72 s compiled at 50 units (width 64), after a cold compile of 250 s. The batch steps until
-# its slowest column is through, so the steps per ms grow with the columns, up to the fixed step's 50.
-PACED_EAGER_STEP = StepCost(fixed=0.025, per_column=4e-6)  # one paced step: ~1000 small ops
-PACED_COMPILED_STEP = StepCost(fixed=1e-5, per_column=4e-6)
+# 187 s eager and 1.72 s compiled at 50 units (width 64), after a cold compile of 250 s; a column took 1.7 steps
+# per ms on average. The batch steps until its slowest column is through, so the batch steps per ms grow with the
+# columns, up to the fixed step's 50; a column costs only its own steps where the moving columns are gathered.
+PACED_EAGER_STEP = StepCost(fixed=0.025, per_column=4e-6)  # one batch step (~1000 small ops); per column-step
+PACED_COMPILED_STEP = StepCost(fixed=1e-4, per_column=1.2e-5)
 PACED_COMPILE_S = 240.0
+PACED_COLUMN_STEPS_PER_MS = 1.7
 
 
 def paced_steps_per_ms(batch: int) -> float:
-    """Expected steps per ms of a paced batch of ``batch`` columns (1.6 at 1 column, 6.5 at 50; the measurements
-    above), at most the fixed step's 50."""
+    """Expected batch steps per ms of a paced batch of ``batch`` columns (1.6 at 1 column, 6.5 at 50; the
+    measurements above), at most the fixed step's 50."""
     return min(50.0, 1.5 + 0.1 * batch)
+
+
+def paced_cost(cost: StepCost, batch: int, duration_ms: float) -> float:
+    """Expected seconds of a paced run: the batch steps at ``cost.fixed`` and the columns' own steps at
+    ``cost.per_column``."""
+    return duration_ms * (paced_steps_per_ms(batch) * cost.fixed + PACED_COLUMN_STEPS_PER_MS * batch * cost.per_column)
 
 
 class Synapse:
@@ -655,8 +663,9 @@ class SynapseModel(DriverBase):
         :func:`paced_steps_per_ms` and the ``PACED_*`` costs."""
         batch = request.members * request.n_units
         if options_for(params.preset, **request.options).stepping is Stepping.PACED:
-            n = request.duration_s * 1e3 * paced_steps_per_ms(batch)
-            return n * PACED_EAGER_STEP(batch), n * PACED_COMPILED_STEP(batch), PACED_COMPILE_S
+            ms = request.duration_s * 1e3
+            return (paced_cost(PACED_EAGER_STEP, batch, ms), paced_cost(PACED_COMPILED_STEP, batch, ms),
+                    PACED_COMPILE_S)
         n = request.duration_s * 1e3 / self.dt_ms(params, request)
         return n * EAGER_STEP(batch), n * COMPILED_STEP(batch), COMPILE_S
 
