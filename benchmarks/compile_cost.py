@@ -36,7 +36,8 @@ def measure(width: int, steps: int, compiled: bool, preset: str) -> dict:
     ps = load_params(SUBMODELS, preset)
     model = UnitModel()
     req = RunRequest(member_ids=torch.arange(width), n_units=1, duration_s=SLOW_DT_MS * 1e-3,
-                     record=("radius",), record_dt_ms=SLOW_DT_MS, compile=compiled)
+                     record=("radius",), record_dt_ms=SLOW_DT_MS, compile=compiled,
+                     options={"stepping": "fixed"})  # the fixed step's constants (the paced ones: docs/synapse.md)
     req.inputs = model.check_inputs({"radius_um": 4.5}, width, 1)
     with single_thread("cpu"):
         state = model.init(ps, req)

@@ -32,7 +32,7 @@ IV, IC = SCHEMA.idx["glu_v"], SCHEMA.idx["glu_c"]
 
 def setup(batch, dtype=torch.float64):
     ps = load_params(SUBMODELS, "paper")
-    syn = Synapse(ps, options_for("paper", events=False, noise=False))
+    syn = Synapse(ps, options_for("paper", events=False, noise=False, stepping="fixed"))  # the fixed splitting step
     p = splitting.pad_columns(syn.param_table(batch, dtype=dtype), batch)
     y = splitting.pad_columns(syn.init_state(batch, dtype=dtype), batch)
     return syn, p, y

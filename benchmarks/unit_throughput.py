@@ -4,7 +4,8 @@ torchdiffeq on the same equations, with the accuracy of each against a tight sci
 
 Two tables:
 
-* **throughput** of the engine as users run it (stochastic, ``--preset``), compiled, at each batch,
+* **throughput** of the engine as users run it (stochastic, ``--preset``), compiled, at each batch, with
+  the fixed 0.02-ms step and event-paced (``paper``; unit-steps counted as the steps the columns took),
   with the projection for the paper's case (50 units for 60 s, target <= 5 min) and the ratio to the
   authors' code (6e6 RK4 steps of 0.01 ms per vessel for 60 s, 295 s of wall time per simulated
   second per vessel under Octave, notes 9.2);
@@ -12,7 +13,7 @@ Two tables:
   pulse still fires), per window: the synapse integrated with its window means of astrocytic Ca and
   cleft Glu, then the vascular block over the window with them. Engine: splitting step + ROS2;
   torchdiffeq: rk4 at the engine's dt (batched) + the engine's ROS2; scipy: solve_ivp RK45 per unit
-  + Radau per unit. Reference: the scipy loop at rtol 1e-9 (RK45) and 1e-10 (Radau). Reported: cost
+  + Radau per unit; the engine with both steppings. Reference: the scipy loop at rtol 1e-9 (RK45) and 1e-10 (Radau). Reported: cost
   per unit-second and the relative error of the radius and of the astrocytic Ca at the end.
 
     python benchmarks/unit_throughput.py [--batches 1 50 1024 16384] [--windows 2] [--preset paper]
@@ -45,8 +46,8 @@ I_CA, I_GLU = syn_mod.SCHEMA.idx["astro_ca"], syn_mod.SCHEMA.idx["glu_cleft"]
 
 
 def engine(batch, windows, compile_step, preset, **options):
-    """Wall time of ``windows`` exchange windows from t = 0, the set-up time of that run, the warm-up time and
-    the radius (um) and astrocytic Ca (uM) after them.
+    """Wall time of ``windows`` exchange windows from t = 0, the set-up time of that run, the warm-up time, the
+    synapse steps the columns took and the radius (um) and astrocytic Ca (uM) after them.
 
     A warm-up state advances one window first (it compiles; the compiled step is shared by every state of the
     configuration); then a fresh state is built (the set-up, e.g. the paper's resting-state calibration, timed
@@ -72,7 +73,9 @@ def engine(batch, windows, compile_step, preset, **options):
         model.advance(state, SLOW_DT_MS * 1e-3 * windows)
         wall = elapsed(t0, f"{windows} windows at batch {batch}")
     obs = model.observe(state, ("radius", "ca_astro"))
-    return wall, setup, warm, float(obs["radius"][0, 0]), float(obs["ca_astro"][0, 0])
+    clock = state.synapse.clock
+    steps = float(clock[1][:batch].sum()) if isinstance(clock, tuple) else float(clock) * batch
+    return wall, setup, warm, steps, float(obs["radius"][0, 0]), float(obs["ca_astro"][0, 0])
 
 
 class Deterministic:
@@ -144,20 +147,23 @@ def main():
     ap.add_argument("--out", default="benchmarks/results/unit_throughput.json")
     args = ap.parse_args()
     dt = syn_mod.PRESET_OPTIONS[args.preset].default_dt_ms
+    steppings = ("fixed", "paced") if args.preset == "paper" else ("fixed",)
     rows = []
     print(f"throughput ({args.preset}, stochastic, compiled, {args.windows} windows of {SLOW_DT_MS:g} ms)")
     for b in args.batches:
-        wall, setup, warm, _, _ = engine(b, args.windows, True, args.preset)
-        sim_s = SLOW_DT_MS * 1e-3 * args.windows
-        r = {"table": "throughput", "batch": b, "preset": args.preset, "wall_s": wall, "setup_s": setup,
-             "warmup_s": warm,
-             "unit_steps_per_s": b * sim_s * 1e3 / dt / wall, "unit_sim_s_per_wall_s": b * sim_s / wall}
-        r["projected_50_units_60_s_wall_s"] = 60.0 * 50 / r["unit_sim_s_per_wall_s"]
-        r["speedup_vs_authors"] = AUTHORS_WALL_PER_SIM_S * r["unit_sim_s_per_wall_s"]
-        rows.append(r)
-        print(f"{b:>6} {r['unit_steps_per_s']:>10.3e} unit-steps/s {r['unit_sim_s_per_wall_s']:>9.3e} unit-s/s  "
-              f"50 units x 60 s: {r['projected_50_units_60_s_wall_s']:>7.0f} s wall  "
-              f"x{r['speedup_vs_authors']:.0f} vs authors  (set-up {setup:.1f} s, warm-up {warm:.0f} s)", flush=True)
+        for stepping in steppings:
+            wall, setup, warm, steps, _, _ = engine(b, args.windows, True, args.preset, stepping=stepping)
+            sim_s = SLOW_DT_MS * 1e-3 * args.windows
+            r = {"table": "throughput", "batch": b, "preset": args.preset, "stepping": stepping, "wall_s": wall,
+                 "setup_s": setup, "warmup_s": warm, "unit_steps_per_s": steps / wall,
+                 "unit_sim_s_per_wall_s": b * sim_s / wall}
+            r["projected_50_units_60_s_wall_s"] = 60.0 * 50 / r["unit_sim_s_per_wall_s"]
+            r["speedup_vs_authors"] = AUTHORS_WALL_PER_SIM_S * r["unit_sim_s_per_wall_s"]
+            rows.append(r)
+            print(f"{b:>6} {stepping:<6} {r['unit_steps_per_s']:>10.3e} unit-steps/s {r['unit_sim_s_per_wall_s']:>9.3e}"
+                  f" unit-s/s  50 units x 60 s: {r['projected_50_units_60_s_wall_s']:>7.0f} s wall  "
+                  f"x{r['speedup_vs_authors']:.0f} vs authors  (set-up {setup:.1f} s, warm-up {warm:.0f} s)",
+                  flush=True)
 
     nw = args.baseline_windows
     sim_s = SLOW_DT_MS * 1e-3 * nw
@@ -166,9 +172,10 @@ def main():
           f"astrocytic Ca = {ca_ref:.6f} uM)")
     pdt = syn_mod.PRESET_OPTIONS["paper"].default_dt_ms
     for b in args.baseline_batches:
-        cases = [("engine eager", lambda: engine(b, nw, False, "paper", events=False, noise=False)),
-                 ("engine compiled", lambda: engine(b, nw, True, "paper", events=False, noise=False)),
-                 ("torchdiffeq rk4", lambda: torchdiffeq_rk4(b, nw, pdt))]
+        det = {"events": False, "noise": False}
+        cases = [(f"engine {st} {how}", lambda st=st, c=c: engine(b, nw, c, "paper", stepping=st, **det))
+                 for st in ("fixed", "paced") for how, c in (("eager", False), ("compiled", True))]
+        cases.append(("torchdiffeq rk4", lambda: torchdiffeq_rk4(b, nw, pdt)))
         if b <= args.scipy_max_batch:
             cases.append(("scipy loop", lambda: scipy_loop(b, nw)))
         for name, fn in cases:

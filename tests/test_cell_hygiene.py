@@ -59,7 +59,8 @@ def test_options_are_enums_with_the_stored_strings():
     assert (o.release_law, o.bouton_ip3_drive, o.noise_form, o.postsynaptic) == (
         "seed_step", "cleft", "seed", "seed_coded")  # the values written into output configs
     assert SynapseOptions(noise_form="seed").noise_form is NoiseForm.AUTHORS_ABS
-    assert options_for("paper", release_law="seed_step") == SynapseOptions(release_law=ReleaseLaw.AUTHORS_STEP)
+    assert (options_for("paper", release_law="seed_step", stepping="fixed")
+            == SynapseOptions(release_law=ReleaseLaw.AUTHORS_STEP))
 
 
 @pytest.mark.parametrize("changes, expected", [

@@ -5,6 +5,9 @@ References: scipy's matrix exponential of the sensor chain, the Poisson law 1 - 
 brute-force scan of the stimulus current, and the fixed-step run of the same model.
 """
 
+import json
+import os
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -150,3 +153,81 @@ def test_paced_member_is_bitwise_independent_of_its_batch():
     assert float(among.release_events_glu.sum()) >= 0
     for n in alone.data_vars:
         np.testing.assert_array_equal(alone[n].values, among[n].values, err_msg=n)
+
+
+LONG = os.environ.get("NGVU_LONG") == "1"
+STAT_MEMBERS, STAT_DURATION_S, STAT_FROM_S = 64, 20.0, 10.0
+
+
+def unit_statistics(stepping: str, **options) -> dict[str, np.ndarray]:
+    """Per member (64 single-unit members of the paper unit over 20 s, compiled): release rates (1/s over the
+    run), astrocytic Ca oscillation (mean, period from the upward crossings of its mean, 5-95 % amplitude) and
+    radius (mean, SD, 5 and 95 %) over 10-20 s."""
+    ds = simulate("unit", preset="paper", members=STAT_MEMBERS, n_units=1, duration_s=STAT_DURATION_S, seed=11,
+                  compile=True, record=["radius", "ca_astro", "release_events_glu", "release_events_gaba"],
+                  options={"stepping": stepping, **options})
+    late = ds.sel(time=slice(STAT_FROM_S, None)).isel(unit=0)
+    ca, r = late.ca_astro.values, late.radius.values
+    above = ca > ca.mean(axis=1, keepdims=True)
+    crossings = (above[:, 1:] & ~above[:, :-1]).sum(axis=1)
+    span = STAT_DURATION_S - STAT_FROM_S
+    return {
+        "release_glu_per_s": ds.release_events_glu.isel(unit=0).sum("time").values / STAT_DURATION_S,
+        "release_gaba_per_s": ds.release_events_gaba.isel(unit=0).sum("time").values / STAT_DURATION_S,
+        "ca_mean_uM": ca.mean(axis=1), "ca_period_s": span / np.maximum(crossings, 1),
+        "ca_amplitude_uM": np.percentile(ca, 95, axis=1) - np.percentile(ca, 5, axis=1),
+        "radius_mean_um": r.mean(axis=1), "radius_sd_um": r.std(axis=1),
+        "radius_p5_um": np.percentile(r, 5, axis=1), "radius_p95_um": np.percentile(r, 95, axis=1),
+    }
+
+
+def compare(a: dict, b: dict) -> dict[str, dict]:
+    """Per statistic: the two ensemble means, the standard error of their difference and z = diff / se."""
+    out = {}
+    for k in a:
+        se = float(np.sqrt(a[k].var(ddof=1) / a[k].size + b[k].var(ddof=1) / b[k].size))
+        diff = float(a[k].mean() - b[k].mean())
+        out[k] = {"a": float(a[k].mean()), "b": float(b[k].mean()), "se": se,
+                  "z": diff / se if se > 0 else (0.0 if diff == 0 else np.inf)}
+    return out
+
+
+@pytest.mark.skipif(not LONG, reason="three compiled runs of 64 units x 20 s (about 15 min with cold compiles on the "
+                    "2-core CPU); run with NGVU_LONG=1 -k statistics")
+def test_paced_statistics_agree_with_the_fixed_step_within_their_sampling_error():
+    """Paced against fixed, and paced at half the tolerance against paced: every statistic's ensemble mean within
+    4 standard errors of the difference (64 members each; power: a shift of 4 SE is detected, which is stated per
+    statistic in the kept JSON as 4 se / mean). NGVU_KEEP=FILE.json keeps the numbers."""
+    tol = options_for("paper").pace_tol
+    fixed, paced, half = unit_statistics("fixed"), unit_statistics("paced"), unit_statistics("paced", pace_tol=tol / 2)
+    result = {"paced_vs_fixed": compare(paced, fixed), "half_tol_vs_paced": compare(half, paced)}
+    if os.environ.get("NGVU_KEEP"):
+        Path(os.environ["NGVU_KEEP"]).write_text(json.dumps(result, indent=1))
+    for case, stats in result.items():
+        for name, s in stats.items():
+            assert abs(s["z"]) <= 4.0, (case, name, s)
+
+
+@pytest.mark.parametrize("argv, text", [
+    (["cell", "--preset", "seed", "--stepping", "paced"], "--stepping paced with --preset seed"),
+    (["cell", "--preset", "dormanns2015", "--stepping", "fixed"], "--stepping with --preset dormanns2015"),
+    (["synapse", "--preset", "seed", "--stepping", "paced"], "--stepping paced with --preset seed"),
+])
+def test_stepping_on_the_command_line_is_checked_before_any_work(argv, text, tmp_path, capsys):
+    from ngvu_torch.cli import main
+
+    out = tmp_path / "o.zarr"
+    assert main([*argv, "--out", str(out)]) == 2
+    assert text in capsys.readouterr().err and not out.exists()
+
+
+def test_stepping_reaches_the_store(tmp_path):
+    """``ngvu synapse --stepping fixed`` and the default of paper: the resolved option in the store's config."""
+    import xarray as xr
+
+    from ngvu_torch.cli import main
+
+    for argv, stepping in ((["--stepping", "fixed"], "fixed"), ([], "paced")):
+        out = tmp_path / f"{stepping}.zarr"
+        assert main(["synapse", "--duration", "0.002", *argv, "--out", str(out), "--no-progress"]) == 0
+        assert json.loads(xr.open_zarr(out).attrs["config"])["options"]["stepping"] == stepping
