@@ -35,18 +35,21 @@ def _uniforms(n, seed):
     return torch.rand(n, generator=g, dtype=torch.float64)
 
 
-@pytest.mark.parametrize("c_nM, horizon_ms", [(100.0, 3.0), (5000.0, 0.5), (20000.0, 0.2)])
-def test_sensor_paths_give_the_exact_chain_law(c_nM, horizon_ms):
-    """Paced sensor steps (a two-transition path per step, the step ending by its last transition or earlier at
-    an arbitrary limit, as the step rule cuts steps) from state 1 to a horizon: the end states have the law of row 1 of scipy's expm(Q T) of the 7-state chain
-    (state 7 returns at rate delta: the refractory case)."""
+@pytest.mark.parametrize("c_nM, horizon_ms, fuses", [(100.0, 3.0, False), (5000.0, 0.5, False),
+                                                     (20000.0, 0.2, False), (20000.0, 0.3, True)])
+def test_sensor_paths_give_the_exact_chain_law(c_nM, horizon_ms, fuses):
+    """Paced sensor steps (a four-transition path per step, the step ending by its horizon or earlier at an
+    arbitrary limit, as the step rule cuts steps) from state 1 to a horizon: the end states have the law of
+    row 1 of scipy's expm(Q T) of the 7-state chain. Refractory case: state 7 returns at rate delta; fusing
+    case (``fuses``): a sensor that reaches 7 fuses there (7 absorbing, delta = 0 in Q), so the fraction in 7 is
+    the first-passage probability by T."""
     R = _release_params()
     kon, koff, gamma, delta = (float(R[n]) for n in ("kon", "koff", "gamma", "delta"))
     Q = np.zeros((7, 7))
     for i in range(7):
         x = i + 1
         fwd = (6 - x) * kon * c_nM if x <= 5 else (gamma if x == 6 else 0.0)
-        bwd = delta if x == 7 else (x - 1) * koff
+        bwd = (0.0 if fuses else delta) if x == 7 else (x - 1) * koff
         if i < 6:
             Q[i, i + 1] = fwd
         if i > 0:
@@ -58,13 +61,14 @@ def test_sensor_paths_give_the_exact_chain_law(c_nM, horizon_ms):
     t = torch.zeros(N, dtype=torch.float64)
     g = torch.Generator().manual_seed(1)
     for _ in range(10_000):
-        if not bool((t < horizon_ms).any()):
+        if not bool(((t < horizon_ms) & ~((x == 7.0) & fuses)).any()):
             break
-        draws = [tuple(torch.rand(N, generator=g, dtype=torch.float64) for _ in range(2)) for _ in range(2)]
-        states, times = release.sensor_path(x, c, draws, R)
+        draws = [tuple(torch.rand(N, generator=g, dtype=torch.float64) for _ in range(2)) for _ in range(4)]
+        states, times, known = release.sensor_path(x, c, draws, R)
         limit = torch.rand(N, generator=g, dtype=torch.float64) * horizon_ms / 3  # other reasons to end a step
-        dt = torch.minimum(torch.minimum(times[-1], limit), horizon_ms - t).clamp(min=0.0)
-        x = release.sensor_at(states, times, dt)
+        dt = torch.minimum(torch.minimum(known, limit), horizon_ms - t).clamp(min=0.0)
+        x = torch.where(x == 7.0, 7.0, release.sensor_at(states, times, dt)) if fuses else release.sensor_at(
+            states, times, dt)
         t = t + dt
     freq = torch.bincount(x.long(), minlength=8)[1:].double().numpy() / N
     sigma = np.sqrt(exact * (1 - exact) / N)

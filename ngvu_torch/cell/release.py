@@ -96,21 +96,24 @@ def sensor_move(x, c, u, R: dict):
 
 
 def sensor_path(x, c, draws, R: dict):
-    """The next ``len(draws)`` transitions of a sensor in state ``x`` at frozen Ca ``c``: ``(states, times)``,
-    ``states[i]`` the state after the i-th transition (``states[0] = x``) and ``times[i]`` the time (ms) of
-    transition i + 1 from now; ``draws`` holds one uniform pair (clock, direction) per transition
-    (:func:`sensor_clock`, :func:`sensor_move`). Exact (the Gillespie path of the chain) up to the last
-    transition time: a step that ends by then knows the sensor's state at its end."""
+    """The next ``len(draws)`` transitions of a sensor in state ``x`` at frozen Ca ``c``: ``(states, times,
+    horizon)``, ``states[i]`` the state after the i-th transition (``states[0] = x``), ``times[i]`` the time (ms)
+    of transition i + 1 from now, and ``horizon`` the time up to which the path is known and fusion-free: the
+    last transition, or the first arrival in the fusion-competent state 7 if earlier (a step ends there, so a
+    vesicle whose refractory period is over fuses on arrival). ``draws`` holds one uniform pair (clock,
+    direction) per transition (:func:`sensor_clock`, :func:`sensor_move`). Exact: the Gillespie path of the chain."""
     states, times, t = [x], [], torch.zeros_like(c)
+    horizon = torch.full_like(c, torch.inf)
     for u_clock, u_dir in draws:
         t = t + sensor_clock(states[-1], c, u_clock, R)
         states.append(sensor_move(states[-1], c, u_dir, R))
         times.append(t)
-    return states, times
+        horizon = torch.where((states[-1] == 7.0) & (states[-2] != 7.0), torch.minimum(horizon, t), horizon)
+    return states, times, torch.minimum(horizon, t)
 
 
 def sensor_at(states, times, dt):
-    """The state at ``dt`` (ms) of a :func:`sensor_path` with ``dt`` at most its last transition time."""
+    """The state at ``dt`` (ms) of a :func:`sensor_path` with ``dt`` at most its horizon."""
     x = states[0]
     for s, t in zip(states[1:], times):
         x = torch.where(t <= dt, s, x)
@@ -131,7 +134,7 @@ def release_events(s, c, v, dt, u_x1, u_x2, u_pois, R: dict, authors_step: bool,
     the fraction of R moved to E at once (``rate`` law) and the number of vesicles released. ``sensors`` (``rate``
     law): the sensor states at the step end, already moved (the event-paced step, :func:`sensor_move`), instead
     of :func:`sensor_step` from ``u_x1``, ``u_x2``; a vesicle fuses in state 7 where the refractory period is
-    over at the step start. The authors' clock is
+    over at the step start, and the refractory clock restarts at the step end. The authors' clock is
     ``|t - t_last| > t_refr``; ``t_since = t - t_last`` keeps their initial values (t_last = 1000 ms
     for Glu, 0 for GABA) without storing absolute times.
     """
@@ -165,5 +168,8 @@ def release_events(s, c, v, dt, u_x1, u_x2, u_pois, R: dict, authors_step: bool,
         reset = n > 0
         f_r = torch.zeros_like(c)
         jump = n * R["u_vesicle"]
-    t_since = torch.clamp(torch.where(reset, 0.0 * c, s.t_since) + dt, max=T_SINCE_MAX)
+    if sensors is None:  # fixed step: the release at the step start
+        t_since = torch.clamp(torch.where(reset, 0.0 * c, s.t_since) + dt, max=T_SINCE_MAX)
+    else:  # paced step: the release at the step end, where R -> E moves
+        t_since = torch.clamp(torch.where(reset, 0.0 * c, s.t_since + dt), max=T_SINCE_MAX)
     return x1, x2, t_since, f_r, jump, n

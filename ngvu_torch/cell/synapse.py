@@ -389,8 +389,9 @@ class Synapse:
         The continuous states take the exponential step of :meth:`step` at that ``dt``; the discrete parts
         keep their laws at any ``dt``. Each Ca sensor draws the path of its next :data:`SENSOR_JUMPS`
         transitions at the step-start Ca (:func:`~ngvu_torch.cell.release.sensor_path`, the Gillespie path), the
-        step ends by the last of them at the latest, and each sensor takes its state at the step end: exact for
-        the chain with the Ca frozen over the step (the memoryless clocks are drawn afresh every step). Spontaneous release is
+        step ends by the last of them (or an arrival in the fusion state 7) at the latest, and each sensor takes
+        its state at the step end: exact for the chain with the Ca frozen over the step (the memoryless clocks
+        are drawn afresh every step). Spontaneous release is
         Poisson with mean lambda(c) dt; the IP3R gate takes its Euler-Maruyama increment with variance ~ dt.
         Released vesicles move R -> E at the step end. Columns at ``t_end`` or with ``code != 0`` do not move.
         Returns ``(y, code, t, k, events_glu, events_gaba, ca_astro dt, glu_cleft dt)``: the last two are
@@ -411,12 +412,12 @@ class Synapse:
             x = torch.stack([getattr(s(f"{tr}_"), name) for tr, name in _SENSORS])
             c = torch.stack([s(f"{tr}_").c for tr, _ in _SENSORS])
             draws = [(pairs[0][list(rows)], pairs[1][list(rows)]) for rows in _SENSOR_DRAWS]
-            path = release.sensor_path(x, c, draws, rates)
-            budget = torch.minimum(budget, path[1][-1].amin(0))
+            states, times, horizon = release.sensor_path(x, c, draws, rates)
+            budget = torch.minimum(budget, horizon.amin(0))
         dt = torch.where(moving, pace.dt(y, terms, budget), 0.0).to(y.dtype)
         sensors = None
         if self.options.events:
-            x_end = release.sensor_at(*path, dt).unbind(0)
+            x_end = release.sensor_at(states, times, dt).unbind(0)
             sensors = {"glu": x_end[:2], "gaba": x_end[2:]}
         new_rows, _, jumps, events = self._events(P, s, u, dt, sensors)
         y_new, code_new = self._update(y, P, s, u, terms, membrane_in, new_rows, jumps, dt, code, lo, hi)
