@@ -2,7 +2,10 @@
 batch width the compiled interval runs at), and compiled artefacts shared per process (a second
 chunk of the same configuration does not compile again)."""
 
+import os
+
 import numpy as np
+import pytest
 import xarray as xr
 
 from ngvu_torch.ensemble.runner import run_ensemble
@@ -18,6 +21,8 @@ n_units = 2
 members = 40
 seed = 4
 compile = true
+[options]
+stepping = "STEPPING"
 [record]
 variables = ["v_pre_glu", "h_astro"]
 dt_ms = 0.5
@@ -40,8 +45,16 @@ def _frames() -> int:
     return sum(counters["frames"].values())
 
 
-def test_compiled_ensemble_is_chunk_invariant_and_compiles_once_per_configuration(tmp_path):
-    (tmp_path / "c.toml").write_text(SPEC)
+LONG = os.environ.get("NGVU_LONG") == "1"
+
+
+@pytest.mark.parametrize("stepping", [
+    "fixed",
+    pytest.param("paced", marks=pytest.mark.skipif(not LONG, reason="two cold compiles of the paced step (about 4 "
+                                                   "min each on the 2-core CPU); run with NGVU_LONG=1")),
+])
+def test_compiled_ensemble_is_chunk_invariant_and_compiles_once_per_configuration(tmp_path, stepping):
+    (tmp_path / "c.toml").write_text(SPEC.replace("STEPPING", stepping))
     big = load_spec(tmp_path / "c.toml", chunk_size=40, out=str(tmp_path / "big.zarr"))  # batch 80 -> width 128
     assert big.compile is True and big.resolved()["compile"] is True
     run_ensemble(big, progress=False)
@@ -70,6 +83,6 @@ def test_compiled_ensemble_is_chunk_invariant_and_compiles_once_per_configuratio
     # the direct compiled simulate on the same members and parameter values gives the same trajectories
     ids = [int(i) for i in np.flatnonzero(st == 0)[:2]]
     direct = simulate("synapse", members=ids, n_units=2, duration_s=0.002, record=["v_pre_glu"], record_dt_ms=0.5,
-                      seed=4, compile=True, per_member={n: ds["sample"].sel(param=n).values[ids]
-                                                        for n in ds.param.values})
+                      seed=4, compile=True, options={"stepping": stepping},
+                      per_member={n: ds["sample"].sel(param=n).values[ids] for n in ds.param.values})
     assert np.array_equal(direct.v_pre_glu.values, ds.v_pre_glu.values[ids])
