@@ -41,6 +41,7 @@ SENSOR_JUMPS = 4  # transitions of a sensor a paced step may hold; a step ends a
 _SENSORS = (("glu", "x1"), ("glu", "x2"), ("gaba", "x1"), ("gaba", "x2"))
 _SENSOR_DRAWS = ((0, 1, 3, 4),) + tuple(tuple(8 + 4 * j + i for i in range(4)) for j in range(SENSOR_JUMPS - 1))
 N_STREAMS_PACED = 8 + 4 * (SENSOR_JUMPS - 1)
+_SENSOR_ROWS = [r for rows in _SENSOR_DRAWS for r in rows]  # the sensors' streams, transition by transition
 
 SCHEMA = StateSchema(
     prefixed("glu_", neuron.STATES + release.STATES)
@@ -402,7 +403,6 @@ class Synapse:
         terms = self._terms(t, y, p, None, None, (P, s), membrane_in)  # rate law: no held f_r
         moving = (t < t_end) & (code == 0)
         u = rng.uniform(keys[:N_STREAMS], k, y.dtype)  # the fixed step's streams (Poisson, noise)
-        pairs = rng.uniform_pair(keys, k, y.dtype)  # the sensors' (clock, direction) pairs
         Pr = P("release")
         budget = self._step_budget(t, t_end, P, s, pace)
         if self.options.events:  # the four sensors (glu x1, x2, gaba x1, x2) as the rows of one [4, batch] block
@@ -411,7 +411,8 @@ class Synapse:
                      for n in ("kon", "koff", "gamma", "delta")}
             x = torch.stack([getattr(s(f"{tr}_"), name) for tr, name in _SENSORS])
             c = torch.stack([s(f"{tr}_").c for tr, _ in _SENSORS])
-            draws = [(pairs[0][list(rows)], pairs[1][list(rows)]) for rows in _SENSOR_DRAWS]
+            clock_u, dir_u = rng.uniform_pair(keys[_SENSOR_ROWS], k, y.dtype)  # [4 * SENSOR_JUMPS, batch] each
+            draws = list(zip(clock_u.split(4), dir_u.split(4)))
             states, times, horizon = release.sensor_path(x, c, draws, rates)
             budget = torch.minimum(budget, horizon.amin(0))
         dt = torch.where(moving, pace.dt(y, terms, budget), 0.0).to(y.dtype)
