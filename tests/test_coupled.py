@@ -154,9 +154,9 @@ def test_seed_one_way_radii_equal_ngvu_cell(net):
     """The authors' pipeline: seed units on their default inputs give bitwise the radii of ngvu cell --network."""
     ds = ngvu.simulate("coupled", preset="seed", network=net, duration_s=0.05, record=["radius"],
                        options=FAST | {"coupling": "one-way", "coupling_dt_s": 0.05, "oxygen_dt_s": 0.05, "trace_s": 0.0},
-                       compile=False)
+                       compile=True)  # compiled seed synapse interval: 1000 eager steps of 50 units take minutes
     cell = ngvu.simulate("unit", preset="seed", network=net, duration_s=0.05, record=["radius"], record_dt_ms=50.0,
-                         compile=False)
+                         compile=True)
     assert np.array_equal(ds.radius.values, cell.radius.values)
 
 

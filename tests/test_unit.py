@@ -19,7 +19,7 @@ def test_seed_unit_follows_the_authors_collapse():
     ps = load_params(SUBMODELS, "seed")
     req = RunRequest(member_ids=torch.arange(1), n_units=2, duration_s=0.5, record=("radius", "ca_astro"),
                      record_dt_ms=100.0, dt_ms=0.05, inputs={"radius_um": torch.tensor([4.5, 2.0])})
-    r = UnitModel().run(ps, req)
+    r = UnitModel().run(ps, req, compile=True, compile_vascular=False)  # the seed interval of seed_streams
     assert int(r.status[0]) == 0
     radius = r.variables["radius"][0]
     assert abs(float(radius[0, -1]) - 2.832) < 0.005 * 2.832
@@ -57,41 +57,81 @@ def test_cell_network_gives_one_unit_per_segment(tmp_path, shared_dir):
     assert len(read_network(path).radii_um) == 50
 
 
-@pytest.mark.parametrize("preset, dt", [("paper", 0.02), ("seed", 0.05)])
-def test_vascular_block_sees_window_means_paper_or_end_samples_seed(monkeypatch, preset, dt):
-    """paper: the vascular step gets the mean cleft Glu and astrocytic Ca over its 50-ms window (every
-    synapse step counts, no aliasing of 1-ms transients); seed: the value at the window end. The unit
-    records the release events of each window (same random streams as the synapse alone)."""
-    from ngvu_torch.cell import synapse as syn_mod
+def _unit_windows(monkeypatch, preset, over, req):
+    """A 1-unit run of ``req``: the inputs the vascular block got per 50-ms window ``[window, 2]`` (cleft Glu
+    mM, astrocytic Ca uM) and the unit's record of release events per window."""
     from ngvu_torch.cell.vascular import Vascular
 
-    over = {"release.a3_glu": 2e3 if preset == "paper" else 1e4}  # frequent releases
     seen = []
     advance = Vascular.advance
 
     def spy(self, y, p, inputs, dt_s, status):
-        seen.append((inputs["glu_cleft"].clone(), inputs["ca_astro"].clone()))
+        seen.append((float(inputs["glu_cleft"][0]), float(inputs["ca_astro"][0])))
         return advance(self, y, p, inputs, dt_s, status)
 
     monkeypatch.setattr(Vascular, "advance", spy)
-    req = dict(member_ids=torch.arange(1), n_units=1, duration_s=0.1, seed=3, dt_ms=dt)
     unit = UnitModel().run(load_params(SUBMODELS, preset, over),
-                           RunRequest(record=("radius", "release_events_glu"), record_dt_ms=50.0, **req))
-    fine = syn_mod.SynapseModel().run(load_params(syn_mod.SUBMODELS, preset, over),
+                           RunRequest(record=("radius", "release_events_glu"), record_dt_ms=50.0, **req),
+                           compile_vascular=False)
+    monkeypatch.setattr(Vascular, "advance", advance)
+    return torch.tensor(seen, dtype=torch.float64), unit.variables["release_events_glu"][0, 0]
+
+
+WINDOW_REQ = dict(member_ids=torch.arange(1), n_units=1, duration_s=0.1, seed=3, compile=True)  # two windows
+
+
+def test_vascular_block_sees_window_means_of_the_paced_steps(monkeypatch):
+    """paper (event-paced): the vascular step gets the time means of cleft Glu and astrocytic Ca over its
+    50-ms window, sum(x_k h_k) / 50 ms over the synapse's own steps h_k (every step counts, no aliasing of
+    1-ms transients; the steps end on the window edges). The synapse alone over the same windows takes the
+    same steps (same random streams) and releases the same vesicles in each. Eager paced steps cost ~30 ms
+    here, so one window without the spikes at t = 0 (about 600 steps through the releases)."""
+    from ngvu_torch.cell import synapse as syn_mod
+
+    over = {"release.a3_glu": 2e3, "stimulus.glu_start": 1e9, "stimulus.gaba_start": 1e9}  # frequent releases
+    req = WINDOW_REQ | {"duration_s": 0.05, "compile": False}
+    got, unit_events = _unit_windows(monkeypatch, "paper", over, req)
+    steps = []
+    paced_step = syn_mod.Synapse.paced_step
+
+    def spy(self, y, p, t, k, keys, t_end, code, lo, hi, pace):
+        out = paced_step(self, y, p, t, k, keys, t_end, code, lo, hi, pace)
+        y1, t1 = out[0], out[2]
+        h = t1[0] - t[0]
+        if h > 0:
+            steps.append((float(t1[0]), float(h), float(y1[self.idx["glu_cleft"], 0]),
+                          float(y1[self.idx["astro_ca"], 0]), float(out[4][0])))
+        return out
+
+    monkeypatch.setattr(syn_mod.Synapse, "paced_step", spy)
+    alone = syn_mod.SynapseModel().run(load_params(syn_mod.SUBMODELS, "paper", over),
+                                       RunRequest(record=("release_events_glu",), record_dt_ms=50.0, **req))
+    t, h, glu, ca, ev = torch.tensor(steps, dtype=torch.float64).T
+    assert abs(float(h.sum()) - 50.0) < 1e-9 and float(t[-1]) == 50.0  # the steps end on the window edge
+    assert 50 < len(h) < 0.5 * 50 / 0.02  # paced: far fewer steps than the fine step's 2500
+    means = torch.stack([(x * h).sum() / 50.0 for x in (glu, ca * 1e-3)])[None]  # Ca: state nM, input uM
+    torch.testing.assert_close(got, means, rtol=1e-10, atol=0)
+    assert float(means[0, 0]) > 0  # releases happened
+    events = ev.sum()[None]
+    assert float(events.sum()) > 0 and torch.equal(unit_events, events)
+    assert torch.equal(alone.variables["release_events_glu"][0, 0], events)
+
+
+def test_vascular_block_sees_window_end_samples_seed(monkeypatch):
+    """seed (the authors' code, fixed step of 0.05 ms): the vascular step gets cleft Glu and astrocytic Ca at
+    its window end; the unit records the release events of each window (same random streams as the synapse
+    alone, recorded at every step). Compiled: the seed interval that the module's other seed runs share."""
+    from ngvu_torch.cell import synapse as syn_mod
+
+    over = {"release.a3_glu": 1e4}
+    got, unit_events = _unit_windows(monkeypatch, "seed", over, WINDOW_REQ)
+    fine = syn_mod.SynapseModel().run(load_params(syn_mod.SUBMODELS, "seed", over),
                                       RunRequest(record=("glu_cleft", "ca_astro", "release_events_glu"),
-                                                 record_dt_ms=dt, **req))
+                                                 record_dt_ms=0.05, **WINDOW_REQ))
     events = fine.variables["release_events_glu"][0, 0].reshape(2, -1).sum(dim=1)
-    assert float(events.sum()) > 0 and torch.equal(unit.variables["release_events_glu"][0, 0], events)
-    glu = fine.variables["glu_cleft"][0, 0].reshape(2, -1)
-    ca = fine.variables["ca_astro"][0, 0].reshape(2, -1)
-    got_glu = torch.stack([s[0][0] for s in seen])
-    got_ca = torch.stack([s[1][0] for s in seen])
-    if preset == "paper":
-        assert torch.allclose(got_glu, glu.mean(dim=1), rtol=1e-10, atol=0)
-        assert torch.allclose(got_ca, ca.mean(dim=1), rtol=1e-10, atol=0)
-        assert float(glu.mean()) > 0  # releases happened
-    else:
-        assert torch.equal(got_glu, glu[:, -1]) and torch.equal(got_ca, ca[:, -1])
+    assert float(events.sum()) > 0 and torch.equal(unit_events, events)
+    ends = torch.stack([fine.variables[n][0, 0].reshape(2, -1)[:, -1] for n in ("glu_cleft", "ca_astro")], 1)
+    assert torch.equal(got, ends)
 
 
 SEED_T_END = 15.0  # s: the pathwise collapse (0-5 s) and the first 5 s of the stochastic regime

@@ -41,7 +41,9 @@ SENSOR_JUMPS = 4  # transitions of a sensor a paced step may hold; a step ends a
 _SENSORS = (("glu", "x1"), ("glu", "x2"), ("gaba", "x1"), ("gaba", "x2"))
 _SENSOR_DRAWS = ((0, 1, 3, 4),) + tuple(tuple(8 + 4 * j + i for i in range(4)) for j in range(SENSOR_JUMPS - 1))
 N_STREAMS_PACED = 8 + 4 * (SENSOR_JUMPS - 1)
-_SENSOR_ROWS = [r for rows in _SENSOR_DRAWS for r in rows]  # the sensors' streams, transition by transition
+# the sensors' streams, transition by transition, as slices of the key rows: an index list would be a tensor
+# constant in the compiled while_loop body, which inductor's C++ wrapper (torch 2.13) leaves undeclared
+_SENSOR_SLICES = (slice(0, 2), slice(3, 5), slice(8, N_STREAMS_PACED))
 
 SCHEMA = StateSchema(
     prefixed("glu_", neuron.STATES + release.STATES)
@@ -411,7 +413,8 @@ class Synapse:
                      for n in ("kon", "koff", "gamma", "delta")}
             x = torch.stack([getattr(s(f"{tr}_"), name) for tr, name in _SENSORS])
             c = torch.stack([s(f"{tr}_").c for tr, _ in _SENSORS])
-            clock_u, dir_u = rng.uniform_pair(keys[_SENSOR_ROWS], k, y.dtype)  # [4 * SENSOR_JUMPS, batch] each
+            sensor_keys = torch.cat([keys[sl] for sl in _SENSOR_SLICES])  # the rows of _SENSOR_DRAWS, in order
+            clock_u, dir_u = rng.uniform_pair(sensor_keys, k, y.dtype)  # [4 * SENSOR_JUMPS, batch] each
             draws = list(zip(clock_u.split(4), dir_u.split(4)))
             states, times, horizon = release.sensor_path(x, c, draws, rates)
             budget = torch.minimum(budget, horizon.amin(0))
