@@ -235,3 +235,13 @@ def test_stepping_reaches_the_store(tmp_path):
         out = tmp_path / f"{stepping}.zarr"
         assert main(["synapse", "--duration", "0.002", *argv, "--out", str(out), "--no-progress"]) == 0
         assert json.loads(xr.open_zarr(out).attrs["config"])["options"]["stepping"] == stepping
+
+
+def test_sensor_key_slices_are_the_sensor_draws_in_order():
+    """The paced step gathers the sensors' key rows by slices (no index constant in the compiled loop body):
+    the same rows, in the order of _SENSOR_DRAWS, so the same random numbers as the index list."""
+    from ngvu_torch.cell.synapse import _SENSOR_DRAWS, _SENSOR_SLICES, N_STREAMS_PACED
+
+    rows = torch.arange(N_STREAMS_PACED)
+    gathered = torch.cat([rows[sl] for sl in _SENSOR_SLICES])
+    assert gathered.tolist() == [r for draw in _SENSOR_DRAWS for r in draw]
