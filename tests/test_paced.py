@@ -212,6 +212,110 @@ def test_paced_statistics_agree_with_the_fixed_step_within_their_sampling_error(
             assert abs(s["z"]) <= 4.0, (case, name, s)
 
 
+# The spike-train experiment: pair i is member i without and with a 20-Hz Glu train over 1-3 s (ms below), the
+# same random streams; GABA off. The response window for the astrocytic Ca event and the vessel's gain.
+TRAIN = {"stimulus.glu_start": (1e9, 1000.0), "stimulus.glu_period": (1e4, 50.0), "stimulus.glu_stop": (1e12, 3000.0)}
+TRAIN_FROM_S, TRAIN_TO_S = 1.0, 3.0
+CA_EVENT_BY_S, GAIN_PEAK_BY_S = 9.0, 12.0  # s: the Ca event's and the dilation's search windows end
+CA_REST_UM, GAIN_PASSED = 0.1, 0.01  # the Ca event is over below CA_REST_UM; the dilation has passed below 1 %
+
+
+def train_pairs(pairs: int, stepping: str, duration_s: float):
+    """``pairs`` paired single-unit paper members (:data:`TRAIN`), compiled, radius 4 um: the run's result with
+    the controls in rows ``0 .. pairs - 1`` and the stimulated members after them."""
+    from ngvu_torch.cell.unit import SUBMODELS, UnitModel
+    from ngvu_torch.models import RunRequest
+
+    on = torch.arange(2 * pairs) >= pairs
+    per_member = {k: torch.where(on, stim, ctrl).double() for k, (ctrl, stim) in TRAIN.items()}
+    req = RunRequest(member_ids=torch.arange(pairs).repeat(2), n_units=1, duration_s=duration_s,
+                     record=("radius", "ca_astro", "release_events_glu"), record_dt_ms=100.0,
+                     inputs={"radius_um": 4.0}, options={"stepping": stepping}, per_member=per_member)
+    ps = load_params(SUBMODELS, "paper", overrides={"stimulus.gaba_start": 1e9})
+    return UnitModel().run(ps, req, compile=True, compile_vascular=False)
+
+
+def train_response(t, ca_ctrl, ca_stim, r_ctrl, r_stim) -> dict[str, float]:
+    """The measures of one pair (records at times ``t``, s): the stimulated astrocyte's Ca peak over the train
+    onset to :data:`CA_EVENT_BY_S` (uM, s) and when its Ca is back below :data:`CA_REST_UM` after it; the
+    control's Ca maximum there; the peak of the gain r_stim / r_ctrl - 1 up to :data:`GAIN_PEAK_BY_S` and when
+    the gain is back below :data:`GAIN_PASSED` after it (inf where not within the run)."""
+    after = lambda t0, x, below: t[(t > t0) & (x < below)][:1].tolist() or [np.inf]  # noqa: E731
+    window = (t > TRAIN_FROM_S) & (t <= CA_EVENT_BY_S + 1e-9)
+    i_ca = int(np.argmax(np.where(window, ca_stim, -np.inf)))
+    gain = r_stim / r_ctrl - 1.0
+    i_gain = int(np.argmax(np.where((t > TRAIN_FROM_S) & (t <= GAIN_PEAK_BY_S + 1e-9), gain, -np.inf)))
+    return {"ca_peak_uM": float(ca_stim[i_ca]), "ca_peak_s": float(t[i_ca]),
+            "ca_back_s": after(t[i_ca], ca_stim, CA_REST_UM)[0], "ca_control_max_uM": float(ca_ctrl[window].max()),
+            "gain_peak": float(gain[i_gain]), "gain_peak_s": float(t[i_gain]),
+            "passed_s": after(t[i_gain], gain, GAIN_PASSED)[0]}
+
+
+def _pair_arrays(r, pairs: int):
+    t = r.time_s.numpy()
+    radius, ca = (r.variables[n][:, 0].numpy() for n in ("radius", "ca_astro"))
+    return t, radius[:pairs], radius[pairs:], ca[:pairs], ca[pairs:]
+
+
+def test_paper_spike_train_dilates_and_the_dilation_passes():
+    """Functional hyperemia, paired (pair 0 of :func:`train_pairs`, paced, 14 s): identical before the train; the
+    train triggers an astrocytic Ca event (> 0.3 uM, through spillover Glu and PLC-beta; the control stays below
+    0.15 uM) that dilates the vessel by > 3 % over the control (the SMC SR uptake); the dilation passes: the gain
+    is back below 1 % within 4 s of the stimulated astrocyte's Ca being back below 0.1 uM (here 2.6 s). The gain
+    follows the Ca event with a lag (over 32 pairs, 15 s: 1.3-3.4 s in 29 of the 30 pairs with a Ca event whose
+    dilation passed within the run, one 6.0 s; fixed step 1.4-3.2 s in all 28), while the event itself comes
+    0.9-6 s after the train ends (docs/unit.md): a deadline after the train is not a property of the model (the
+    former test's 8 s held for 12 of 32 pairs paced, 13 fixed). No state leaves its range (status OK)."""
+    from ngvu_torch.integrate import status as st
+
+    r = train_pairs(1, "paced", 14.0)
+    assert r.status.tolist() == [st.OK, st.OK]
+    t, *rows = _pair_arrays(r, 1)
+    r_ctrl, r_stim, ca_ctrl, ca_stim = (x[0] for x in rows)
+    before = t <= TRAIN_FROM_S + 1e-9
+    assert np.array_equal(r_ctrl[before], r_stim[before]) and np.array_equal(ca_ctrl[before], ca_stim[before])
+    m = train_response(t, ca_ctrl, ca_stim, r_ctrl, r_stim)
+    assert m["ca_peak_uM"] > 0.3 and m["ca_control_max_uM"] < 0.15, m
+    assert m["gain_peak"] > 0.03, m
+    assert m["passed_s"] - m["ca_back_s"] < 4.0, m
+
+
+TRAIN_PAIRS, TRAIN_DURATION_S = 32, 15.0
+
+
+def train_statistics(stepping: str) -> dict[str, np.ndarray]:
+    """Per pair of :data:`TRAIN_PAIRS` over :data:`TRAIN_DURATION_S`: the Glu releases of the stimulated member
+    during the train, the Ca peak and its time, the gain peak; and over the pairs with a Ca event (peak
+    > 0.3 uM) whose dilation passed within the run, the lag of the gain behind the Ca (``passed_s - ca_back_s``)."""
+    r = train_pairs(TRAIN_PAIRS, stepping, TRAIN_DURATION_S)
+    t, r_ctrl, r_stim, ca_ctrl, ca_stim = _pair_arrays(r, TRAIN_PAIRS)
+    m = [train_response(t, *x) for x in zip(ca_ctrl, ca_stim, r_ctrl, r_stim)]
+    col = lambda k: np.array([x[k] for x in m])  # noqa: E731
+    train = (t > TRAIN_FROM_S) & (t <= TRAIN_TO_S + 1e-9)
+    lag = col("passed_s") - col("ca_back_s")
+    return {"releases_in_train": r.variables["release_events_glu"][TRAIN_PAIRS:, 0].numpy()[:, train].sum(axis=1),
+            "ca_peak_uM": col("ca_peak_uM"), "ca_peak_s": col("ca_peak_s"), "gain_peak": col("gain_peak"),
+            "lag_s": lag[(col("ca_peak_uM") > 0.3) & np.isfinite(lag)]}
+
+
+@pytest.mark.skipif(not LONG, reason="two compiled runs of 64 columns x 15 s (about 9 min on the 2-core CPU with warm "
+                    "compiles); run with NGVU_LONG=1 -k spike_train_statistics")
+def test_paced_spike_train_statistics_agree_with_the_fixed_step_within_their_sampling_error():
+    """The spike-train response in distribution (32 pairs each): paced against fixed, every statistic's ensemble
+    mean within 4 standard errors of the difference; in both, at least 80 % of the pairs have a Ca event, the
+    mean dilation is > 5 % and the gain follows the Ca within 4 s in at least 90 % of them.
+    NGVU_KEEP=FILE.json keeps the numbers."""
+    fixed, paced = train_statistics("fixed"), train_statistics("paced")
+    result = compare(paced, fixed)
+    if os.environ.get("NGVU_KEEP"):
+        Path(os.environ["NGVU_KEEP"]).write_text(json.dumps(result, indent=1))
+    for name, s in result.items():
+        assert abs(s["z"]) <= 4.0, (name, s)
+    for stats in (fixed, paced):
+        assert (stats["ca_peak_uM"] > 0.3).mean() >= 0.8 and stats["gain_peak"].mean() > 0.05
+        assert (stats["lag_s"] < 4.0).mean() >= 0.9
+
+
 @pytest.mark.parametrize("argv, text", [
     (["cell", "--preset", "seed", "--stepping", "paced"], "--stepping paced with --preset seed"),
     (["cell", "--preset", "dormanns2015", "--stepping", "fixed"], "--stepping with --preset dormanns2015"),
