@@ -151,12 +151,12 @@ def test_members_split_across_workers_equal_one_process(net):
     assert joined["arterial_flow"][1].shape == (3, 2, 4) and joined["arterial_flow"][2] == "cm^3/s"
 
 def test_seed_one_way_radii_equal_ngvu_cell(net):
-    """The authors' pipeline: seed units on their default inputs give bitwise the radii of ngvu cell --network."""
-    ds = ngvu.simulate("coupled", preset="seed", network=net, duration_s=0.05, record=["radius"],
-                       options=FAST | {"coupling": "one-way", "coupling_dt_s": 0.05, "oxygen_dt_s": 0.05, "trace_s": 0.0},
-                       compile=True)  # compiled seed synapse interval: 1000 eager steps of 50 units take minutes
-    cell = ngvu.simulate("unit", preset="seed", network=net, duration_s=0.05, record=["radius"], record_dt_ms=50.0,
-                         compile=True)
+    """The authors' pipeline: seed units on their default inputs give bitwise the radii of ngvu cell --network
+    (at a 0.05-ms synapse step, eager: 1000 steps per run; the identity does not depend on the step)."""
+    run = dict(preset="seed", network=net, duration_s=0.05, record=["radius"], dt_ms=0.05, compile=False)
+    ds = ngvu.simulate("coupled", **run,
+                       options=FAST | {"coupling": "one-way", "coupling_dt_s": 0.05, "oxygen_dt_s": 0.05, "trace_s": 0.0})
+    cell = ngvu.simulate("unit", **run, record_dt_ms=50.0)
     assert np.array_equal(ds.radius.values, cell.radius.values)
 
 

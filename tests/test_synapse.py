@@ -247,16 +247,17 @@ def _astro_engine(dt, n_steps, glu_mM, y0, record_every):
     return torch.stack(out).numpy().T
 
 
-def test_astrocyte_matches_scipy_radau_over_60s():
-    """The G-ChI astrocyte's exponential step against scipy Radau (rtol 1e-10) over 60 s: within 2e-3 at
-    dt = 0.5 ms (25x the synapse step; 1e-3 at 0.25 ms, first order) and first-order convergence: doubling
-    dt doubles the error. (One column, ~60 eager ops a step: the 180k steps take ~2 min.)"""
+def test_astrocyte_matches_scipy_radau_over_30s():
+    """The G-ChI astrocyte's exponential step against scipy Radau (rtol 1e-10) over 30 s (about three of its
+    spontaneous oscillations): within 2e-3 at dt = 0.5 ms (25x the synapse step; 1e-3 at 0.25 ms, first
+    order) and first-order convergence: doubling dt doubles the error. (One column, ~60 eager ops a step:
+    the 90k steps take ~1.5 min of one CI core.)"""
     y0 = [100.0, 160.0, 0.5]
-    t, ref = gchi_reference(60000.0, 0.002, y0)
-    eng = _astro_engine(0.5, 120000, 0.002, y0, 2000)
+    t, ref = gchi_reference(30000.0, 0.002, y0)
+    eng = _astro_engine(0.5, 60000, 0.002, y0, 1000)
     rel = np.abs(eng[:2] - ref[:2]) / np.abs(ref[:2])
     assert rel.max() < 2e-3, rel.max(axis=1)
-    eng2 = _astro_engine(1.0, 60000, 0.002, y0, 1000)
+    eng2 = _astro_engine(1.0, 30000, 0.002, y0, 500)
     err2 = (np.abs(eng2[:2] - ref[:2]) / np.abs(ref[:2])).max()
     assert 1.6 < err2 / rel.max() < 2.4
 

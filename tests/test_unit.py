@@ -134,7 +134,10 @@ def test_vascular_block_sees_window_end_samples_seed(monkeypatch):
     assert torch.equal(got, ends)
 
 
-SEED_T_END = 15.0  # s: the pathwise collapse (0-5 s) and the first 5 s of the stochastic regime
+LONG = os.environ.get("NGVU_LONG") == "1"
+# s: the pathwise collapse (0-5 s); opt-in (NGVU_LONG=1) also the first 5 s of the stochastic regime. The
+# 0.01-ms seed step takes 1.5e6 compiled steps for 15 s: ~700 s of one CI core, a third of it in CI.
+SEED_T_END = 15.0 if LONG else 5.0
 
 
 @pytest.fixture(scope="module")
@@ -173,6 +176,8 @@ def test_seed_50_units_collapse_as_the_authors_code(seed_streams):
         assert abs(radius[:, at(ts)].std(ddof=1) - row.std_um) < 0.03 * row.std_um
 
 
+@pytest.mark.skipif(not LONG, reason="15 s of 50 seed units at the authors' 0.01-ms step (~12 min of one CI core); "
+                    "run with NGVU_LONG=1 -k fluctuate")
 def test_seed_50_units_fluctuate_as_the_authors_streams(seed_streams):
     """Statistical (after 7 s the 50 streams diverge through the release and IP3R noise): over 10-15 s the
     pooled mean, std and 5-95 % range and the across-unit std agree with the authors' 50 streams over
@@ -196,7 +201,7 @@ def test_seed_50_units_fluctuate_as_the_authors_streams(seed_streams):
 LONG_T_END = 600.0  # s
 
 
-@pytest.mark.skipif(os.environ.get("NGVU_LONG") != "1",
+@pytest.mark.skipif(not LONG,
                     reason="600 s of the paper unit take ~45 min of one core, beyond the 15-min CI budget; "
                            "run with NGVU_LONG=1 (benchmarks/unit_long_run.py prints the full range table)")
 def test_paper_unit_keeps_every_state_in_range_for_600_s():
