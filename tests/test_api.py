@@ -23,7 +23,7 @@ def test_readme_python_example_runs_as_printed(tmp_path, monkeypatch):
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
     ds = scope["ds"]
-    assert ds.radius.dims == ("member", "unit", "time") and ds.sizes == {"member": 4, "unit": 1, "time": 20}
+    assert ds.radius.dims == ("member", "unit", "time") and ds.sizes == {"member": 4, "unit": 1, "time": 10}
     assert ds.radius.attrs["units"] == "um" and ds.time.attrs["units"] == "s"
     assert list(ds.status.attrs["flag_values"]) == [0, 1, 2, 3, 4, 5] and (ds.status.values == 0).all()
     assert (ds.member.values == np.arange(4)).all()

@@ -152,7 +152,7 @@ def seed_streams(shared_dir):
     radii = read_network(shared_dir / "data" / "brain99" / "secomb_GreensV4_Brain_network.dat").radii_um
     req = RunRequest(member_ids=torch.arange(1), n_units=50, duration_s=SEED_T_END, record=("radius",),
                      record_dt_ms=50.0, inputs={"radius_um": torch.as_tensor(radii, dtype=torch.float64)})
-    r = UnitModel().run(load_params(SUBMODELS, "seed"), req, compile=True, compile_vascular=False)
+    r = UnitModel().run(load_params(SUBMODELS, "seed"), req, compile=True)
     authors = pd.read_csv(shared_dir / "reference" / "seed_ngvu_outputs" / "authors_radius_stats.csv", comment="#")
     return r, r.time_s.numpy(), r.variables["radius"][0].numpy(), authors.set_index(np.round(authors.t_s, 2))
 
