@@ -40,7 +40,7 @@ def record_grid(duration_s: float, record_dt_ms: float, grain_ms: float, grain_n
         raise ConfigError(f"--duration {duration_s:g} s / --record-dt {record_dt_ms:g} ms: more than {MAX_RECORDS:.0e} "
                           "records; record less often or split the run")
     ratio = record_dt_ms / grain_ms
-    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+    if not math.isfinite(ratio) or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         raise ConfigError(f"--record-dt {record_dt_ms:g} ms must be a positive multiple of {grain_name} "
                           f"{grain_ms:g} ms")
     n = record_times(duration_s, record_dt_ms).size
