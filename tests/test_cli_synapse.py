@@ -28,6 +28,7 @@ def test_writes_store_with_named_variables_and_units(tmp_path):
     (["--duration", "-1"], "--duration -1.0: must be > 0 s"),
     (["--dt", "0.2"], "--dt 0.2 ms: the synapse step must be in (0, 0.05] ms"),
     (["--record-dt", "0.015"], "must be a positive multiple of --dt"),
+    (["--record-dt", "1e308"], "must be a positive multiple of --dt"),  # ratio to the step overflows to inf
     (["--dtype", "float16"], "--dtype 'float16'"),
 ])
 def test_bad_arguments_fail_before_work(tmp_path, capsys, args, message):

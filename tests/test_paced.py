@@ -217,6 +217,7 @@ def test_paced_statistics_agree_with_the_fixed_step_within_their_sampling_error(
 TRAIN = {"stimulus.glu_start": (1e9, 1000.0), "stimulus.glu_period": (1e4, 50.0), "stimulus.glu_stop": (1e12, 3000.0)}
 TRAIN_FROM_S, TRAIN_TO_S = 1.0, 3.0
 CA_EVENT_BY_S, GAIN_PEAK_BY_S = 9.0, 12.0  # s: the Ca event's and the dilation's search windows end
+CA_EVENT_UM = 0.3  # a Ca event: the stimulated astrocyte's peak above this
 CA_REST_UM, GAIN_PASSED = 0.1, 0.01  # the Ca event is over below CA_REST_UM; the dilation has passed below 1 %
 
 
@@ -275,7 +276,7 @@ def test_paper_spike_train_dilates_and_the_dilation_passes():
     before = t <= TRAIN_FROM_S + 1e-9
     assert np.array_equal(r_ctrl[before], r_stim[before]) and np.array_equal(ca_ctrl[before], ca_stim[before])
     m = train_response(t, ca_ctrl, ca_stim, r_ctrl, r_stim)
-    assert m["ca_peak_uM"] > 0.3 and m["ca_control_max_uM"] < 0.15, m
+    assert m["ca_peak_uM"] > CA_EVENT_UM and m["ca_control_max_uM"] < 0.15, m
     assert m["gain_peak"] > 0.03, m
     assert m["passed_s"] - m["ca_back_s"] < 4.0, m
 
@@ -295,7 +296,7 @@ def train_statistics(stepping: str) -> dict[str, np.ndarray]:
     lag = col("passed_s") - col("ca_back_s")
     return {"releases_in_train": r.variables["release_events_glu"][TRAIN_PAIRS:, 0].numpy()[:, train].sum(axis=1),
             "ca_peak_uM": col("ca_peak_uM"), "ca_peak_s": col("ca_peak_s"), "gain_peak": col("gain_peak"),
-            "lag_s": lag[(col("ca_peak_uM") > 0.3) & np.isfinite(lag)]}
+            "lag_s": lag[(col("ca_peak_uM") > CA_EVENT_UM) & np.isfinite(lag)]}
 
 
 @pytest.mark.skipif(not LONG, reason="two compiled runs of 64 columns x 15 s (about 9 min on the 2-core CPU with warm "
@@ -312,7 +313,7 @@ def test_paced_spike_train_statistics_agree_with_the_fixed_step_within_their_sam
     for name, s in result.items():
         assert abs(s["z"]) <= 4.0, (name, s)
     for stats in (fixed, paced):
-        assert (stats["ca_peak_uM"] > 0.3).mean() >= 0.8 and stats["gain_peak"].mean() > 0.05
+        assert (stats["ca_peak_uM"] > CA_EVENT_UM).mean() >= 0.8 and stats["gain_peak"].mean() > 0.05
         assert (stats["lag_s"] < 4.0).mean() >= 0.9
 
 
