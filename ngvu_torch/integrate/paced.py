@@ -74,7 +74,8 @@ class PacedStepper:
         column at an interval start): ``(y, code, clock, sums)``, ``sums`` the named step outputs summed over
         the interval, each ``[batch]``."""
         t, k = clock
-        t_end = (t.max() + duration_ms).to(torch.float64)
+        t_end = (t.max() + duration_ms).to(torch.float64).reshape(1)  # [1], not 0-d: a 0-d float input makes
+        # dynamo trace it as a Python scalar and restart its analysis once (tensorify), a whole second trace
         acc = torch.zeros(len(self.sums), y.shape[1], dtype=y.dtype, device=y.device)
         cols = None  # the gathered columns, or None for all
         sub = (y, code, acc, t, k, p, keys)
