@@ -14,13 +14,15 @@ from ngvu_torch.params import load_params
 
 def test_seed_unit_follows_the_authors_collapse():
     """Authors' code (tight replay, notes 9.4): vessel 1 R = 4.500 -> 2.832 um at 0.5 s; astrocytic Ca
-    falls from 100 nM to 58-62 nM by about 1 s. The synapse runs at 0.05 ms here to keep the test short:
-    the seed radius depends on the synapse only through the slowly varying astrocytic Ca."""
+    falls from 100 nM to 58-62 nM by about 1 s. Compiled at the preset's step (0.01 ms): the seed interval that
+    the module's other seed runs share (one cold compile for the module; 5e4 compiled steps take seconds)."""
     ps = load_params(SUBMODELS, "seed")
     req = RunRequest(member_ids=torch.arange(1), n_units=2, duration_s=0.5, record=("radius", "ca_astro"),
-                     record_dt_ms=100.0, dt_ms=0.05, inputs={"radius_um": torch.tensor([4.5, 2.0])})
+                     record_dt_ms=100.0, inputs={"radius_um": torch.tensor([4.5, 2.0])})
     r = UnitModel().run(ps, req, compile=True, compile_vascular=False)  # the seed interval of seed_streams
-    assert int(r.status[0]) == 0
+    from ngvu_torch.integrate import status as st
+
+    assert int(r.status[0]) in (st.OK, st.NO_POLE)  # the pole, as in seed_streams: the radius goes on unaffected
     radius = r.variables["radius"][0]
     assert abs(float(radius[0, -1]) - 2.832) < 0.005 * 2.832
     assert float(radius[1, -1]) < 2.0  # every vessel collapses towards ~1.8 um
@@ -118,7 +120,7 @@ def test_vascular_block_sees_window_means_of_the_paced_steps(monkeypatch):
 
 
 def test_vascular_block_sees_window_end_samples_seed(monkeypatch):
-    """seed (the authors' code, fixed step of 0.05 ms): the vascular step gets cleft Glu and astrocytic Ca at
+    """seed (the authors' code, fixed step of 0.01 ms): the vascular step gets cleft Glu and astrocytic Ca at
     its window end; the unit records the release events of each window (same random streams as the synapse
     alone, recorded at every step). Compiled: the seed interval that the module's other seed runs share."""
     from ngvu_torch.cell import synapse as syn_mod
