@@ -686,8 +686,12 @@ class SynapseModel(DriverBase):
         batch = members * n_units
         dev, dtype = request.device, request.dtype
         cols = {k: v for k, v in batch_columns(request, batch).items() if k in syn.param_names} or None
-        p = splitting.pad_columns(syn.param_table(batch, cols, dtype=dtype, device=dev), batch)
         y = splitting.pad_columns(syn.init_state(batch, dtype=dtype, device=dev, per_batch=cols), batch)
+        p = splitting.pad_columns(syn.param_table(batch, cols, dtype=dtype, device=dev), batch)
+        if request.compile:  # the table at full width even where no parameter varies per column: a shared
+            # [n_param, 1] table is another input shape, so another graph (a second cold compile) for the same
+            # width; eager keeps the shared table (its steps dispatch ~12 % faster with [1]-wide parameter rows)
+            p = p.expand(-1, y.shape[1]).contiguous()
         keys = splitting.pad_columns(
             rng.stream_keys(request.seed, request.member_ids.to(dev), n_units, syn.n_streams), batch)
         lo, hi = SCHEMA.bounds(dtype, dev)
