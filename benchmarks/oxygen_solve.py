@@ -6,13 +6,14 @@
   (``--points`` tissue points per side, mirror images for the closed box unless ``--no-images``).
 * ``convergence``: tissue pO2 statistics and the O2 budget of one preset at 16^3, 32^3, 64^3.
 * ``speed``: one steady O2 solve (paper preset, solved flows, radii +-15 % per member) for
-  ``--batches`` members, batched torch vs scipy's sparse direct solve (``splu``) of the same Newton
-  systems per member (same Newton iteration count, scipy timed on one member), with the largest
-  pO2 difference between the torch and the scipy-Newton solution beside it.
+  ``--batches`` members on each of ``--grids`` (default ``--grid``), batched torch against scipy's sparse
+  direct solve (``splu``) per member: member 0's Newton iteration count times one measured scipy
+  factor-and-solve of its system (:func:`speed`), with the largest pO2 difference between the torch and
+  the scipy-Newton solution beside it (scipy only on ``--scipy-grids``).
 
     OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py reference --grid 32 --points 16
     OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py convergence --preset paper
-    OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py speed --grid 32 --batches 1 64
+    OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py speed --grids 32 64 --batches 1 8 64
 
 Prints JSON lines and writes benchmarks/results/oxygen_<mode>.json.
 """
@@ -85,7 +86,7 @@ def reference(args) -> dict:
 def convergence(args) -> dict:
     ps = load_params(["micro", *PRESET_SUBMODELS])
     rows = []
-    for n in args.grids:
+    for n in args.grids or [16, 32, 64]:
         if args.preset == "secomb":
             net = read_network(SECOMB)
             rows.append(fv_secomb(n, net, ps, read_prescribed_flow(SECOMB, net)))
@@ -106,44 +107,64 @@ def convergence(args) -> dict:
     return {"preset": args.preset, "rows": rows}
 
 
+def scipy_newton_step(ox: OxygenTransport, ops, c: torch.Tensor) -> tuple[float, np.ndarray]:
+    """One Newton step of the steady problem at ``c`` [1, n] by scipy's sparse direct solve (SuperLU, its default
+    COLAMD ordering): its seconds (factor and solve of the assembled Jacobian) and the correction ``dc`` (Pa)."""
+    jac, _ = ox.jacobian(c, ops, None)
+    a = jac.scipy(0).tocsc()
+    res = ox.residual(c, ops, None)[0].cpu().numpy()
+    t = time.perf_counter()
+    dc = spla.splu(a).solve(-res)
+    return elapsed(t, "scipy Newton step"), dc
+
+
 def speed(args) -> dict:
+    """Per grid: the batched torch steady solve at each of ``--batches`` (radii +-15 % per member, member 0 the
+    same in every batch) against scipy per member. scipy's time is the Newton iteration count of member 0's solve
+    (the pseudo-transient steps and the final Newton; every iteration is one sparse system of the same pattern)
+    times one measured factor-and-solve of that system: a full scipy path is that many factorisations (about
+    16 min at 32^3 on this CPU), beyond a benchmark run. The same step, taken from member 0's torch solution,
+    is the scipy-Newton solution that the accuracy column compares against (``max_abs_diff_mmhg``, every
+    vessel node and tissue cell)."""
     net = read_network(SHARED / "brain99_network.dgf")
     ps = load_params(["micro", *PRESET_SUBMODELS])
-    flow = CoupledFlow(net, Grid3D.around(net.nodes, args.grid), FlowParams.from_params(ps), device=args.device)
-    ox = OxygenTransport(flow, OxygenParams.from_params(ps, "paper"))
     rows = []
-    for b in args.batches:
-        rng = np.random.default_rng(1)
-        radii = torch.as_tensor(net.radii * rng.uniform(0.85, 1.15, (b, net.n_segments)), device=args.device)
-        sol = flow.solve(radii)
-        t = time.perf_counter()
-        st = ox.steady(sol, radii)
-        t_torch = elapsed(t)
-        # scipy: the same Newton path for member 0, every system by splu
-        ops = ox.operators(sol, radii[:1])
-        c = radii.new_zeros(1, ox.n)
-        t = time.perf_counter()
-        steps = [float(dt) for dt in 0.1 * 2.0 ** np.arange(24)] + [None]
-        for dt in steps:
-            step = None if dt is None else ox.time_terms(c, ops, dt)
-            for _ in range(60):
-                jac, _ = ox.jacobian(c, ops, step)
-                res = ox.residual(c, ops, step)
-                dc = spla.splu(jac.scipy(0).tocsc(), permc_spec="MMD_AT_PLUS_A").solve(-res[0].cpu().numpy())
-                new = (c + torch.as_tensor(dc, device=c.device)[None]).clamp(0, ox.p.po2_inlet)
-                change = float((new - c).abs().max() / new.abs().max())
-                c = new
-                if change < (1e-6 if dt is not None else 1e-11):
-                    break
-        t_scipy = elapsed(t)
-        ref = torch.cat([st.po2_vessel[:1], st.po2_tissue[:1]], dim=1)
-        rows.append({"grid": args.grid, "batch": b, "unknowns": ox.n, "torch_s": t_torch,
-                     "torch_per_member_s": t_torch / b, "scipy_per_member_s": t_scipy,
-                     "speedup_per_member": t_scipy / (t_torch / b), "newton": st.newton_iterations,
-                     "krylov": st.krylov_iterations,
-                     "max_abs_diff_mmhg": float((ref - c).abs().max()) * PA_TO_MMHG,
-                     "device": args.device, "threads": torch.get_num_threads()})
-        print(json.dumps(rows[-1]), flush=True)
+    for grid in args.grids or [args.grid]:
+        flow = CoupledFlow(net, Grid3D.around(net.nodes, grid), FlowParams.from_params(ps), device=args.device)
+        ox = OxygenTransport(flow, OxygenParams.from_params(ps, "paper"))
+
+        def solve(b: int):
+            rng = np.random.default_rng(1)  # row 0 (member 0) is the same for every batch size
+            radii = torch.as_tensor(net.radii * rng.uniform(0.85, 1.15, (b, net.n_segments)), device=args.device)
+            sol = flow.solve(radii)
+            t = time.perf_counter()
+            st = ox.steady(sol, radii)
+            return st, elapsed(t, f"torch steady solve, {b} members"), sol, radii
+
+        alone, alone_s, sol1, radii1 = solve(1)  # member 0 alone: its Newton count, the scipy step from its solution
+        scipy = dict.fromkeys(("scipy_step_s", "scipy_per_member_s", "speedup_per_member", "max_abs_diff_mmhg"))
+        if grid in args.scipy_grids:
+            c1 = torch.cat([alone.po2_vessel, alone.po2_tissue], dim=1)
+            step_s, dc = scipy_newton_step(ox, ox.operators(sol1, radii1), c1)
+            scipy_solution = (c1 + torch.as_tensor(dc, device=c1.device)[None]).clamp(0, ox.p.po2_inlet)
+            scipy |= {"scipy_step_s": step_s, "scipy_per_member_s": alone.newton_iterations * step_s}
+        for b in args.batches:
+            st, t_torch = (alone, alone_s) if b == 1 else solve(b)[:2]
+            if scipy["scipy_step_s"] is not None:
+                c0 = torch.cat([st.po2_vessel[:1], st.po2_tissue[:1]], dim=1)
+                scipy |= {"speedup_per_member": scipy["scipy_per_member_s"] / (t_torch / b),
+                          "max_abs_diff_mmhg": float((c0 - scipy_solution).abs().max()) * PA_TO_MMHG}
+            rows.append({"grid": grid, "batch": b, "unknowns": ox.n, "torch_s": t_torch,
+                         "torch_per_member_s": t_torch / b, "newton": st.newton_iterations,
+                         "krylov": st.krylov_iterations, "scipy_newton_member0": alone.newton_iterations, **scipy,
+                         "device": args.device, "threads": torch.get_num_threads()})
+            print(json.dumps(rows[-1]), flush=True)
+    head = ("grid", "batch", "unknowns", "torch_s", "torch_per_member_s", "newton", "scipy_step_s",
+            "scipy_per_member_s", "speedup_per_member", "max_abs_diff_mmhg")
+    print(" | ".join(head))
+    for r in rows:
+        print(" | ".join(f"{r[k]:.4g}" if isinstance(r[k], float) else "-" if r[k] is None else str(r[k])
+                         for k in head))
     return {"rows": rows}
 
 
@@ -151,11 +172,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("mode", choices=("reference", "convergence", "speed"))
     ap.add_argument("--grid", type=int, default=32)
-    ap.add_argument("--grids", type=int, nargs="+", default=[16, 32, 64])
+    ap.add_argument("--grids", type=int, nargs="+", help="convergence: default 16 32 64; speed: default --grid")
     ap.add_argument("--points", type=int, default=16, help="Green's tissue points per side")
     ap.add_argument("--no-images", action="store_true", help="Green's: infinite medium (GreensV4) instead of images")
     ap.add_argument("--preset", default="paper", choices=("paper", "seed", "secomb"))
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64])
+    ap.add_argument("--scipy-grids", type=int, nargs="*", default=[32],
+                    help="speed: the grids where scipy is timed (one SuperLU factorisation of the 64^3 system took "
+                         "about 29 min of this CPU)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
