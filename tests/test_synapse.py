@@ -108,13 +108,16 @@ def test_hh_spike_time_converges_to_rk4_reference(paper_spike):
 
 
 def test_seed_bouton_calcium_after_spike():
-    """Authors' code (Octave rerun, notes sec. 9.4): spike +36.9 mV, bouton Ca peak 5.70 uM at 15 ms."""
-    dt = 0.01
-    tr = trajectory("seed", 4000, dt)
-    t = np.arange(1, 4001) * dt
+    """Authors' code (Octave rerun, notes sec. 9.4): spike +36.9 mV, bouton Ca peak 5.70 uM at 15 ms. The run
+    ends at 25 ms, past the accepted peak times (12-18 ms), with the Ca falling after its one peak (2500 eager
+    steps of the seed synapse, ~50 s of a loaded CI core; 40 ms took 82 s)."""
+    dt, n = 0.01, 2500
+    tr = trajectory("seed", n, dt)
+    t = np.arange(1, n + 1) * dt
     c = tr["glu_c"][:, 0].numpy() * 1e-3
     v = tr["glu_v"][:, 0].numpy()
     i = int(np.argmax(c))
+    assert c[-1] < c[i]  # the peak lies inside the run
     assert abs(c[i] - 5.7) < 0.2 * 5.7, c[i]
     assert abs(t[i] - 15.0) < 0.2 * 15.0, t[i]
     assert 30.0 < v.max() < 45.0

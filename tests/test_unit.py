@@ -137,9 +137,10 @@ def test_vascular_block_sees_window_end_samples_seed(monkeypatch):
 
 
 LONG = os.environ.get("NGVU_LONG") == "1"
-# s: the pathwise collapse (0-5 s); opt-in (NGVU_LONG=1) also the first 5 s of the stochastic regime. The
-# 0.01-ms seed step takes 1.5e6 compiled steps for 15 s: ~700 s of one CI core, a third of it in CI.
-SEED_T_END = 15.0 if LONG else 5.0
+# s: the pathwise collapse (0-2.5 s); opt-in (NGVU_LONG=1) also every unit's collapse by 5 s and the first 5 s of
+# the stochastic regime. The 0.01-ms seed step takes 1.5e6 compiled steps for 15 s: ~700 s of one CI core; the
+# fixture's 2.5 s in CI take 112 s of one core (warm compile cache; the 5 s that CI ran before took 216 s).
+SEED_T_END = 15.0 if LONG else 2.5
 
 
 @pytest.fixture(scope="module")
@@ -161,9 +162,9 @@ def seed_streams(shared_dir):
 
 def test_seed_50_units_collapse_as_the_authors_code(seed_streams):
     """Pathwise (deterministic collapse, notes 9.4): vessel 1 4.500 -> 2.832 / 2.152 / 1.788 / 1.758 um at
-    0.5 / 1 / 2 / 2.5 s within 0.5 %, every unit 1.81 +- 0.03 um at 5 s; the across-vessel mean and std of
-    the authors' 50 streams at 0.5-2 s within 0.5 % and 3 %. Members that cross the nNOS pole go on
-    (status NO_POLE) with their radius unaffected."""
+    0.5 / 1 / 2 / 2.5 s within 0.5 %; the across-vessel mean and std of the authors' 50 streams at 0.5-2 s
+    within 0.5 % and 3 %. Members that cross the nNOS pole go on (status NO_POLE) with their radius
+    unaffected. (Every unit at 1.81 um by 5 s: the opt-in test below.)"""
     from ngvu_torch.integrate import status as st
 
     r, t, radius, authors = seed_streams
@@ -171,11 +172,19 @@ def test_seed_50_units_collapse_as_the_authors_code(seed_streams):
     at = lambda ts: int(round(ts / 0.05)) - 1  # noqa: E731  (records at 0.05, 0.10, ... s)
     for ts, ref in ((0.5, 2.832), (1.0, 2.152), (2.0, 1.788), (2.5, 1.758)):
         assert abs(radius[0, at(ts)] - ref) < 0.005 * ref, (ts, radius[0, at(ts)])
-    assert abs(radius[:, at(5.0)] - 1.81).max() < 0.03
     for ts in (0.5, 1.0, 2.0):
         row = authors.loc[ts]
         assert abs(radius[:, at(ts)].mean() - row.mean_um) < 0.005 * row.mean_um
         assert abs(radius[:, at(ts)].std(ddof=1) - row.std_um) < 0.03 * row.std_um
+
+
+@pytest.mark.skipif(not LONG, reason="5 s or more of 50 seed units at the authors' 0.01-ms step (the fixture then runs "
+                    "15 s, ~12 min of one CI core); run with NGVU_LONG=1 -k collapsed")
+def test_seed_50_units_all_collapsed_by_5_s(seed_streams):
+    """Pathwise (notes 9.4): by 5 s every one of the 50 vessels has collapsed to 1.81 +- 0.03 um, whatever its
+    brain99 radius."""
+    _, t, radius, _ = seed_streams
+    assert abs(radius[:, int(round(5.0 / 0.05)) - 1] - 1.81).max() < 0.03
 
 
 @pytest.mark.skipif(not LONG, reason="15 s of 50 seed units at the authors' 0.01-ms step (~12 min of one CI core); "
