@@ -13,7 +13,7 @@ SHARED = REPO.parent / "shared"
 torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else max(1, min(2, torch.get_num_threads())))
 
 # The heaviest test files, heaviest first (seconds of one worker in a cold CI run on the 2-core CPU: paced 480,
-# unit 300, notebooks 330, synapse 320, arterial physics 260, vascular 220, coupled 160; the rest < 110 s each).
+# notebooks 330, synapse 290, unit 270, arterial physics 260, vascular 220, coupled 160; the rest < 110 s each).
 # ``--dist loadfile`` (pyproject.toml) hands whole files to the workers in collection order, so these go out
 # first and the light files fill in at the end: the longest-processing-time rule, which keeps one worker from
 # starting a 5-min file when the other is nearly done.
