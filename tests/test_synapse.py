@@ -232,36 +232,40 @@ def gchi_reference(t_end_ms, glu_mM, y0):
     return sol.t, sol.y
 
 
-def _astro_engine(dt, n_steps, glu_mM, y0, record_every):
+def _astro_engine(dts, n_steps, glu_mM, y0, record_every):
+    """The engine's astrocyte from ``y0``, one column per step of ``dts`` (ms, all columns in one batch: an eager
+    step costs its dispatch, not its width), ``n_steps`` steps: ``[record, state, column]`` every
+    ``record_every`` steps and at the start."""
     ps = load_params(SUBMODELS, "paper")
     syn = Synapse(ps, options_for("paper"))
     P = Rows(syn.param_table(1), syn.pidx, "astrocyte.")
-    y = torch.tensor(y0, dtype=torch.float64)[:, None]
-    glu = torch.full((1,), glu_mM, dtype=torch.float64)
+    dt = torch.tensor(dts, dtype=torch.float64)
+    y = torch.tensor(y0, dtype=torch.float64)[:, None].repeat(1, len(dts))
+    glu = torch.full((len(dts),), glu_mM, dtype=torch.float64)
     idx = {"ca": 0, "ip3": 1, "h": 2}
-    out = [y[:, 0].clone()]
+    out = [y.clone()]
     for i in range(n_steps):
         d = astrocyte.astrocyte_drift(Rows(y, idx), P, glu, 0.0 * glu, abs_h=False)
         a = torch.stack([d[k][0] for k in idx])
         b = torch.stack([d[k][1] for k in idx])
         y = exp_step(y, a, b, dt)
         if (i + 1) % record_every == 0:
-            out.append(y[:, 0].clone())
-    return torch.stack(out).numpy().T
+            out.append(y.clone())
+    return torch.stack(out).numpy()
 
 
 def test_astrocyte_matches_scipy_radau_over_30s():
     """The G-ChI astrocyte's exponential step against scipy Radau (rtol 1e-10) over 30 s (about three of its
     spontaneous oscillations): within 2e-3 at dt = 0.5 ms (25x the synapse step; 1e-3 at 0.25 ms, first
-    order) and first-order convergence: doubling dt doubles the error. (One column, ~60 eager ops a step:
-    the 90k steps take ~1.5 min of one CI core.)"""
+    order) and first-order convergence: doubling dt doubles the error. (dt = 0.5 and 1 ms as two columns of one
+    batch, 60k eager steps of ~60 ops, ~1 min of one CI core; the 1-ms column runs on to 60 s, unused.)"""
     y0 = [100.0, 160.0, 0.5]
-    t, ref = gchi_reference(30000.0, 0.002, y0)
-    eng = _astro_engine(0.5, 60000, 0.002, y0, 1000)
-    rel = np.abs(eng[:2] - ref[:2]) / np.abs(ref[:2])
+    t, ref = gchi_reference(30000.0, 0.002, y0)  # records every 0.5 s
+    eng = _astro_engine([0.5, 1.0], 60000, 0.002, y0, 500)  # every 0.25 s (dt 0.5) and 0.5 s (dt 1)
+    fine, coarse = eng[::2, :, 0].T, eng[: t.size, :, 1].T
+    rel = np.abs(fine[:2] - ref[:2]) / np.abs(ref[:2])
     assert rel.max() < 2e-3, rel.max(axis=1)
-    eng2 = _astro_engine(1.0, 30000, 0.002, y0, 500)
-    err2 = (np.abs(eng2[:2] - ref[:2]) / np.abs(ref[:2])).max()
+    err2 = (np.abs(coarse[:2] - ref[:2]) / np.abs(ref[:2])).max()
     assert 1.6 < err2 / rel.max() < 2.4
 
 
