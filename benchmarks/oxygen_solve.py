@@ -13,7 +13,8 @@
 
     OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py reference --grid 32 --points 16
     OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py convergence --preset paper
-    OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py speed --grids 32 64 --batches 1 8 64
+    OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py speed --grids 32 --batches 1 8 64   # ~20 min
+    OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py speed --grids 64 --batches 1   # torch only, ~2 min
 
 Prints JSON lines and writes benchmarks/results/oxygen_<mode>.json.
 """
