@@ -124,7 +124,7 @@ def speed(args) -> dict:
     same in every batch) against scipy per member. scipy's time is the Newton iteration count of member 0's solve
     (the pseudo-transient steps and the final Newton; every iteration is one sparse system of the same pattern)
     times one measured factor-and-solve of that system: a full scipy path is that many factorisations (about
-    16 min at 32^3 on this CPU), beyond a benchmark run. The same step, taken from member 0's torch solution,
+    17 min at 32^3 on this CPU), beyond a benchmark run. The same step, taken from member 0's torch solution,
     is the scipy-Newton solution that the accuracy column compares against (``max_abs_diff_mmhg``, every
     vessel node and tissue cell)."""
     net = read_network(SHARED / "brain99_network.dgf")

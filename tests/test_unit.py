@@ -183,7 +183,7 @@ def test_seed_50_units_collapse_as_the_authors_code(seed_streams):
 def test_seed_50_units_all_collapsed_by_5_s(seed_streams):
     """Pathwise (notes 9.4): by 5 s every one of the 50 vessels has collapsed to 1.81 +- 0.03 um, whatever its
     brain99 radius."""
-    _, t, radius, _ = seed_streams
+    _, _, radius, _ = seed_streams
     assert abs(radius[:, int(round(5.0 / 0.05)) - 1] - 1.81).max() < 0.03
 
 
