@@ -15,7 +15,7 @@ from scipy.integrate import solve_ivp
 from ngvu_torch.cell import astrocyte, release
 from ngvu_torch.cell.synapse import N_STREAMS, SCHEMA, SUBMODELS, Synapse, _transmitter, options_for
 from ngvu_torch.integrate import rng
-from ngvu_torch.integrate.gates import exp_step
+from ngvu_torch.integrate.gates import exp_step, exp_step_rows
 from ngvu_torch.integrate.torchdiffeq_adapter import odeint_rows
 from ngvu_torch.params import load_params
 from ngvu_torch.state import Rows
@@ -204,6 +204,23 @@ def test_one_glu_event_cleft_peak_and_clearance():
     for _ in range(33):
         g = exp_step(g, torch.zeros(1, dtype=torch.float64), torch.tensor([float(R["g_c"])]), 0.01)
     assert abs(float(g[0]) / 0.15 - math.exp(-0.33 * 3.0)) < 1e-6
+
+
+def test_stacked_eager_step_equals_the_row_by_row_step_bitwise():
+    """:func:`exp_step_rows` steps the rows with drift terms as one stacked tensor when eager; it must give the
+    bits of :func:`exp_step` row by row (the compiled layout), for a float and a per-column step, with the
+    series branch of phi1 (b dt < 1e-4) and rows without terms left as they are."""
+    g = torch.Generator().manual_seed(0)
+    y = torch.rand(6, 64, generator=g, dtype=torch.float64)
+    b = torch.rand(64, generator=g, dtype=torch.float64)
+    terms = {"r0": (y[1] * 3.0, b), "r2": (y[0] - 1.0, b * 1e-7), "r3": (b, torch.zeros(64, dtype=torch.float64)),
+             "r5": (y[4], torch.tensor(2.0, dtype=torch.float64))}
+    names = [f"r{i}" for i in range(6)]
+    for dt in (0.02, torch.rand(64, generator=g, dtype=torch.float64)):
+        got = exp_step_rows(y, terms, names, dt)
+        want = [exp_step(y[i], *terms[n], dt) if n in terms else y[i] for i, n in enumerate(names)]
+        for n, a, w in zip(names, got, want):
+            assert torch.equal(a, w), n
 
 
 # ------------------------------------------------------------------------------------ astrocyte

@@ -27,7 +27,7 @@ import torch
 from ..compile_cache import StepCost, pays
 from ..errors import ConfigError
 from ..integrate import rng, splitting, status
-from ..integrate.gates import exp_step
+from ..integrate.gates import exp_step, exp_step_rows, stack_terms
 from ..models import DriverBase
 from ..state import Rows, StateSchema, prefixed
 from . import astrocyte, gliotransmission, neuron, postsynaptic, release, stimulus
@@ -163,13 +163,18 @@ class Pace:
     def dt(self, y, terms: dict, budget):
         """The step (ms) of every column ``[batch]`` from its state ``y`` and drift ``terms`` (row -> (a, b)),
         at most ``budget``."""
+        def longest(a, b, x, floor):
+            return self.tol * (x.abs() + floor) / (a - b * x).abs().clamp(min=1e-300)
+
         limit = torch.full_like(y[0], self.dt_max_ms)
-        for i, var in enumerate(SCHEMA.vars):
-            if var.name in terms:
-                a, b = terms[var.name]
-                rate = (a - b * y[i]).abs()
-                scale = self.tol * (y[i].abs() + PACE_FLOORS[var.units])
-                limit = torch.minimum(limit, scale / rate.clamp(min=1e-300))
+        rows = [(i, var) for i, var in enumerate(SCHEMA.vars) if var.name in terms]
+        if torch.compiler.is_compiling():  # row by row, as :func:`~ngvu_torch.integrate.gates.exp_step_rows`
+            for i, var in rows:
+                limit = torch.minimum(limit, longest(*terms[var.name], y[i], PACE_FLOORS[var.units]))
+        else:  # eager: the rows stacked, a few ops in all
+            a, b = stack_terms(terms, [var.name for _, var in rows], y)
+            floor = torch.tensor([PACE_FLOORS[var.units] for _, var in rows], dtype=y.dtype, device=y.device)
+            limit = torch.minimum(limit, longest(a, b, y[[i for i, _ in rows]], floor[:, None]).amin(0))
         return torch.minimum(limit.clamp(min=self.dt_min_ms), budget.to(y.dtype))
 
 PRESET_OPTIONS = {
@@ -468,8 +473,7 @@ class Synapse:
         """The continuous update, the release jumps and the IP3R noise of one step of ``dt``; then the status
         check (a column that leaves its range keeps its step-start state and gets a code)."""
         o = self.options
-        # row by row: one stacked state per step, no stacked (a, b) intermediates
-        rows = [exp_step(y[i], *terms[n], dt) if n in terms else y[i] for i, n in enumerate(SCHEMA.names)]
+        rows = exp_step_rows(y, terms, SCHEMA.names, dt)
         # Rush-Larsen ordering: the membranes step with the gates already advanced (gates first).
         for tr in ("glu", "gaba"):
             iv = self.idx[f"{tr}_v"]

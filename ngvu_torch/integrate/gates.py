@@ -26,6 +26,34 @@ def exp_step(x: torch.Tensor, a: torch.Tensor, b: torch.Tensor, dt: float) -> to
     return x + (a - b * x) * (dt * phi1(b * dt))
 
 
+def stack_terms(terms: dict, names, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The drift terms ``{row name: (a, b)}`` of the rows ``names`` as two ``[len(names), batch]`` tensors in the
+    dtype and batch shape of the rows of ``like`` (``[n_state, batch]``)."""
+    shape = like.shape[1:]
+
+    def row(v):
+        if isinstance(v, torch.Tensor) and v.shape == shape and v.dtype == like.dtype:
+            return v  # the usual case: no op
+        return torch.as_tensor(v, dtype=like.dtype, device=like.device).expand(shape)
+    return tuple(torch.stack([row(terms[n][j]) for n in names]) for j in (0, 1))
+
+
+def exp_step_rows(y: torch.Tensor, terms: dict, names, dt) -> list[torch.Tensor]:
+    """The rows of ``y`` (``[n_state, batch]``, row names ``names``) after :func:`exp_step` of every row named in
+    ``terms`` (``{row name: (a, b)}``) over ``dt``; the other rows as they are. The same elementwise arithmetic in
+    either layout: compiled, row by row (inductor fuses the rows into one kernel; a stack would add
+    intermediates); eager, one step of the stacked rows, a dozen tensor ops instead of a dozen per row (the eager
+    step is bound by the per-op dispatch, about 5 us an op)."""
+    if torch.compiler.is_compiling():
+        return [exp_step(y[i], *terms[n], dt) if n in terms else y[i] for i, n in enumerate(names)]
+    rows = list(y.unbind(0))
+    idx = [i for i, n in enumerate(names) if n in terms]
+    a, b = stack_terms(terms, [names[i] for i in idx], y)
+    for i, r in zip(idx, exp_step(y[idx], a, b, dt).unbind(0)):
+        rows[i] = r
+    return rows
+
+
 def vtrap(x: torch.Tensor, y: float) -> torch.Tensor:
     """``x / (exp(x / y) - 1)`` with its limit ``y`` at x = 0 (HH alpha_n, alpha_m singularities)."""
     small = (x / y).abs() < 1e-6
