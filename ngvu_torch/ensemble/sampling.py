@@ -20,8 +20,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
-from scipy.stats import qmc
 
 from ..errors import ConfigError
 
@@ -52,6 +50,9 @@ class Distribution:
         return dict(self.args)[key]
 
     def _frozen(self):
+        from scipy import stats  # here, not at import: scipy.stats takes ~1.5 s to import, and every command
+        # imports this module
+
         a = dict(self.args)
         if self.kind == "uniform":
             return stats.uniform(loc=a["low"], scale=a["high"] - a["low"])
@@ -146,6 +147,8 @@ def unit_design(method: str, n: int, d: int, seed: int, *, scramble: bool = True
         return np.zeros((n, 0))
     if method == "montecarlo":
         return rng.random((n, d))
+    from scipy.stats import qmc
+
     if method == "lhs":
         return qmc.LatinHypercube(d, scramble=scramble, rng=rng).random(n)
     if method == "sobol":
