@@ -20,7 +20,7 @@ import torch
 from torch._higher_order_ops import while_loop
 
 from ..compile_cache import CompileOrEager
-from .splitting import PAD
+from .splitting import PAD, plain
 
 CHUNK = 64  # steps between the host checks of an interval
 
@@ -57,11 +57,12 @@ class PacedStepper:
     def _loop(self, y, code, acc, t, k, t_end, p, keys, lo, hi):
         body = self._body(t_end, p, keys, lo, hi)
         i = torch.zeros((), dtype=torch.int64, device=y.device)
-        for _ in range(CHUNK):
-            if not bool(((t < t_end) & (code == 0)).any()):
-                break
-            y, code, acc, t, k, i = body(y, code, acc, t, k, i)
-        return y, code, acc, t, k
+        with torch.inference_mode():
+            for _ in range(CHUNK):
+                if not bool(((t < t_end) & (code == 0)).any()):
+                    break
+                y, code, acc, t, k, i = body(y, code, acc, t, k, i)
+        return plain(y, code, acc, t, k)
 
     @staticmethod
     def start(width: int, device) -> tuple[torch.Tensor, torch.Tensor]:

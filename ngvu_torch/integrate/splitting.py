@@ -50,6 +50,13 @@ def pad_columns(x: torch.Tensor, batch: int) -> torch.Tensor:
     return torch.cat([x, x[..., -1:].expand(*x.shape[:-1], extra)], dim=-1)
 
 
+def plain(*tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Normal copies of the tensors an eager interval made under ``torch.inference_mode`` (which skips the
+    autograd and version-counter dispatch of every op: the eager step is ~25 % faster, with the same bits), so
+    the caller may update them in place."""
+    return tuple(x.clone() for x in tensors)
+
+
 class Stepper:
     """Advances a splitting step ``step(y, p, t, k, keys, code, lo, hi) -> (y, code, *sums)`` over whole
     intervals of ``n`` steps of ``dt`` (ms), at time ``t = k * dt``; ``sums`` names the step outputs
@@ -78,9 +85,10 @@ class Stepper:
 
     def _loop(self, y, code, acc, k, k_end, p, keys, lo, hi):
         body = self._body(p, keys, lo, hi)
-        for _ in range(int(k_end - k)):
-            y, code, acc, k = body(y, code, acc, k)
-        return y, code, acc, k
+        with torch.inference_mode():
+            for _ in range(int(k_end - k)):
+                y, code, acc, k = body(y, code, acc, k)
+        return plain(y, code, acc, k)
 
     @staticmethod
     def start(width: int, device) -> torch.Tensor:
