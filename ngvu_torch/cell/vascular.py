@@ -39,7 +39,7 @@ from ..compile_cache import CompileOrEager
 from ..errors import ConfigError
 from ..integrate import status as st
 from ..integrate.implicit import jacobian, ros2_adaptive
-from ..integrate.splitting import PAD, pad_columns
+from ..integrate.splitting import PAD, pad_columns, plain
 from ..params.loader import ParamSet
 from ..units import pa_to_mmhg
 from . import crossbridge, endfoot, nitric_oxide, smc_ec, wall
@@ -245,7 +245,11 @@ class Vascular:
             ratio = torch.where(self.status(y1) == st.OK, ratio, torch.full_like(ratio, math.inf))
             return torch.where(self.status(y0) == st.OK, ratio, torch.zeros_like(ratio))
 
-        return ros2_adaptive(f, y, dt_s, error_ratio)
+        if isinstance(self._rhs, CompileOrEager):  # compiled: its graph was traced outside inference mode
+            return ros2_adaptive(f, y, dt_s, error_ratio)
+        with torch.inference_mode():  # eager: ~25 % less dispatch, the same bits (splitting.plain)
+            y1 = ros2_adaptive(f, y, dt_s, error_ratio)
+        return plain(y1)[0]
 
     def status(self, y):
         """Per-column status codes (:mod:`ngvu_torch.integrate.status`) of ``y``: non-finite, out of the
