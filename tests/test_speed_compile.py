@@ -31,9 +31,9 @@ def _request(members: int, duration_s: float, dt_ms=None, options=None) -> RunRe
 
 
 @pytest.mark.parametrize("duration_s, members, compiles", [
-    (0.05, 1, False),  # one window: ~12 s eager against ~100 s of cold compile
+    (0.05, 1, False),  # one window: ~24 s eager against ~170 s of cold compile
     (0.3, 1, False),
-    (1.0, 1, True),  # the default `ngvu cell` at the fixed step: 250 s eager, ~110 s compiled with its compile
+    (1.0, 1, True),  # `ngvu cell --stepping fixed`: ~480 s eager, ~175 s compiled with its compile
     (0.5, 1024, True),
     (3.0, 50, True),
 ])
@@ -43,9 +43,10 @@ def test_auto_compiles_the_unit_when_the_eager_time_exceeds_the_compile_time(dur
     eager, compiled, compile_s = m.run_costs(ps, _request(members, duration_s))
     assert m.auto_compile(ps, _request(members, duration_s)) is compiles
     assert (eager > compile_s + compiled) is compiles
-    # the default 1-s run: about 250 s eager (issue 15 measured 253 s), about a minute and a half to compile
+    # the 1-s fixed-step run: 5e4 eager steps of 9.4 ms (benchmarks/compile_cost.py, idle, stop 24), cold compiles
+    # of 109 s (synapse loop) and 57 s (vascular rhs)
     if (duration_s, members) == (1.0, 1):
-        assert 200 < eager < 300 and 60 < compile_s < 150 and compiled < 20
+        assert 400 < eager < 550 and 120 < compile_s < 200 and compiled < 20
 
 
 @pytest.mark.parametrize("duration_s, members, compiles", [
@@ -71,7 +72,7 @@ def test_auto_rule_of_the_paced_step(duration_s, members, compiles):
 def test_auto_rule_follows_the_step_count_and_the_batch():
     m = syn_mod.SynapseModel()
     ps = load_params(m.submodels, "paper")
-    # break-even of the synapse at small batches: COMPILE_S / (eager - compiled) per step, 1e4 .. 3e4 steps
+    # break-even of the synapse at small batches: COMPILE_S / (eager - compiled) per step, ~1.2e4 steps
     per_step = syn_mod.EAGER_STEP(1) - syn_mod.COMPILED_STEP(1)
     n_even = syn_mod.COMPILE_S / per_step
     assert 1e4 < n_even < 3e4

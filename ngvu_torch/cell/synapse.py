@@ -236,19 +236,21 @@ def _transmitter(P, tr: str) -> dict:
 _STEPPERS: dict = {}  # (options, dt, parameter names, compile) -> Stepper
 
 # The costs behind compile="auto" (:meth:`SynapseModel.auto_compile`), per synapse step at a padded batch width,
-# one free core of the project's 2-core CPU, float64, paper preset (benchmarks/compile_cost.py; eager measured
-# at 64 and 1024 columns under load 7 and scaled by 3.7 to the unloaded 64-column step, 5.0 ms = the 253 s of
-# a 1-s `ngvu cell` run in issue 15; compiled: an upper fit of docs/unit.md's 60 us at 64, 0.93 ms at 1024
-# and 29 ms at 16384 columns; compile: a cold compile of the interval loop, +71 s on the first interval under
-# load 6.4; the unit's 60 + 40 s match the cold `ngvu cell --duration 3` of 124 s at load 2, of which 14 s step).
-EAGER_STEP = StepCost(fixed=4.8e-3, per_column=2.8e-6)  # ~400 small ops, Python dispatch-bound
+# one free core of the project's 2-core CPU, float64, paper preset (benchmarks/compile_cost.py; eager: 9.4 ms at
+# 64 and 11.8 ms at 1024 columns, machine idle, with the stacked eager rows and inference mode of
+# integrate/gates.py and integrate/splitting.py (20.9 ms at 64 before them); compiled: an upper fit of
+# docs/unit.md's 60 us at 64, 0.93 ms at 1024 and 29 ms at 16384 columns (159 us at 64 idle, stop 24); compile:
+# a cold compile of the interval loop at width 64, +109 s on the first interval, machine idle, stop 24).
+EAGER_STEP = StepCost(fixed=9.3e-3, per_column=2.5e-6)  # Python dispatch-bound
 COMPILED_STEP = StepCost(fixed=4e-5, per_column=1.5e-6)  # one C++ while_loop per interval
-COMPILE_S = 60.0  # s: trace, lowering and C++ build of the interval loop, cold cache
+COMPILE_S = 110.0  # s: trace, lowering and C++ build of the interval loop, cold cache
 # stepping = paced (this 2-core CPU, nothing else running, paper, float64): a 1-s run took 36 s eager at 1 unit,
 # 187 s eager and 1.72 s compiled at 50 units (width 64), after a cold compile of 250 s; a column took 1.7 steps
 # per ms on average. The batch steps until its slowest column is through, so the batch steps per ms grow with the
 # columns, up to the fixed step's 50; a column costs only its own steps where the moving columns are gathered.
 PACED_EAGER_STEP = StepCost(fixed=0.025, per_column=4e-6)  # one batch step (~1000 small ops); per column-step
+# (measured before the stacked rows and inference mode; an eager batch step is now 11-13 ms at width 64 and
+# 24 ms at 1024, stop 24: the eager lock-step batch does not fit this per-column-step form; to be refitted)
 PACED_COMPILED_STEP = StepCost(fixed=1e-4, per_column=1.2e-5)
 PACED_COMPILE_S = 240.0
 PACED_COLUMN_STEPS_PER_MS = 1.7
@@ -680,7 +682,7 @@ class SynapseModel(DriverBase):
 
     def auto_compile(self, params, request) -> bool:
         """Compile when it pays (:func:`ngvu_torch.compile_cache.pays` of :meth:`run_costs`): from about
-        2e4 steps (0.4 s of ``paper``) at small batches; a cold compile costs about :data:`COMPILE_S`."""
+        1.2e4 fixed steps (0.24 s of ``paper``) at small batches; a cold compile costs about :data:`COMPILE_S`."""
         return pays(*self.run_costs(params, request))
 
     def init(self, params, request) -> SynapseState:

@@ -42,11 +42,11 @@ INPUTS = {"radius_um": Observable("um", "initial (segment) radius")} | NETWORK_I
 PROTOCOLS = {"dormanns2015": 2015, "dormanns2016": 2016}  # vascular-only preset -> Dormanns protocol year
 # compile="auto" costs of one vascular window (ROS2 with its adaptive substeps) at a padded batch width, and the
 # cold compile of its right-hand side (two graphs), measured like the synapse's (synapse.EAGER_STEP) with
-# benchmarks/compile_cost.py: eager 240 ms at 64 and 2.3 s at 1024 columns, compiled 4.8 ms at 64, first window
-# +36 s (cold), all under load 6-7, scaled by 3.7 to one free core
-VASCULAR_EAGER = StepCost(fixed=0.035, per_column=5.6e-4)
-VASCULAR_COMPILED = StepCost(fixed=0.001, per_column=3e-5)
-VASCULAR_COMPILE_S = 40.0
+# benchmarks/compile_cost.py, machine idle (stop 24): eager 174 ms at 64 and 1.36 s at 1024 columns (inference
+# mode); compiled 8.1 ms at 64, first window +56.5 s (cold cache)
+VASCULAR_EAGER = StepCost(fixed=0.095, per_column=1.23e-3)
+VASCULAR_COMPILED = StepCost(fixed=0.0062, per_column=3e-5)
+VASCULAR_COMPILE_S = 57.0
 
 
 @dataclass
@@ -169,8 +169,8 @@ class UnitModel(_CellDriver):
                 compile_s + VASCULAR_COMPILE_S)
 
     def auto_compile(self, params, request) -> bool:
-        """Compile when it pays (:func:`ngvu_torch.compile_cache.pays` of :meth:`run_costs`): the default 1-s
-        ``ngvu cell`` compiles, a 0.05-s run steps eagerly."""
+        """Compile when it pays (:func:`ngvu_torch.compile_cache.pays` of :meth:`run_costs`): a 1-s fixed-step
+        run compiles; the default 1-s ``ngvu cell`` (paced) and a 0.05-s run step eagerly."""
         return pays(*self.run_costs(params, request))
 
     def resolved_options(self, params, request) -> dict:
