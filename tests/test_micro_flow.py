@@ -241,3 +241,32 @@ def test_single_component_network(params):
     assert float((node.abs().max(dim=1).values / s.inflow[:, 0]).max()) < 1e-10
     mean = s.p_vessel @ torch.as_tensor(flow.bc.mean_weights).T / MMHG_TO_PA
     assert float((mean - 30).abs().max()) < 0.01
+
+
+def test_a_member_solution_does_not_depend_on_its_place_in_the_batch():
+    """Chunk invariance of the batched solves: each member of a batch of three (different radii) gives bitwise
+    the flow and steady oxygen of that member solved alone. The shipped synthetic network has an odd number of
+    vessel nodes, so the members' vessel blocks sit at differently aligned offsets: batched MKL kernels gave
+    other last bits there on an AVX2 CPU (linalg.member_matmul)."""
+    from ngvu_torch.micro.synthetic import synthetic_network
+    from ngvu_torch.micro.transport import OxygenParams, OxygenTransport
+
+    net = synthetic_network(0)
+    ps = load_params(["micro"])
+    flow = CoupledFlow(net, Grid3D.around(net.nodes, 8), FlowParams.from_params(ps))
+    assert flow.n1 % 2 == 1
+    r0 = torch.as_tensor(net.radii)
+    radii = torch.stack([r0, 1.1 * r0, r0 * torch.as_tensor(np.random.default_rng(2).uniform(0.9, 1.1, net.n_segments))])
+    oxygen = OxygenTransport(flow, OxygenParams.from_params(ps, "paper"))
+
+    def solve(r):
+        sol = flow.solve(r)
+        o2 = oxygen.steady(sol, r)
+        return sol.p_vessel, sol.p_tissue, sol.flow, sol.wall_shear_stress, sol.transmural, o2.po2_vessel, o2.po2_tissue
+
+    together = solve(radii)
+    for m in range(3):
+        alone = solve(radii[m:m + 1])
+        for name, a, b in zip(("p_vessel", "p_tissue", "flow", "wss", "transmural", "po2_vessel", "po2_tissue"),
+                              together, alone):
+            assert torch.equal(a[m], b[0]), (m, name, float((a[m] - b[0]).abs().max()))

@@ -37,7 +37,7 @@ from ..units import CM3_TO_M3, M_TO_UM, MMHG_TO_PA
 from .boundary import FlowBoundary, flow_boundary
 from .coupling import SurfaceCoupling, surface_coupling
 from .grid import Grid3D
-from .linalg import BatchedMatrix, BlockJacobi, Pattern, SeparableInverse, cg, direct_solve
+from .linalg import BatchedMatrix, BlockJacobi, Pattern, SeparableInverse, cg, direct_solve, member_matmul, member_solve
 from .network import Network
 
 
@@ -198,9 +198,9 @@ class CoupledFlow:
         """Coefficients [B, C] = (lambda_1..lambda_(C-1), t) that give each component's weighted
         mean p1 the target value."""
         m = self._t(self.bc.mean_weights)  # [C, n1]
-        mx = torch.einsum("cn,bnk->bck", m, x[:, : self.n1])  # [B, C, K]
+        mx = member_matmul(m.expand(x.shape[0], -1, -1), x[:, : self.n1])  # [B, C, K]
         lhs = torch.cat([mx[:, :, 1:], torch.ones_like(mx[:, :, :1])], dim=2)  # [B, C, C]
-        return torch.linalg.solve(lhs, self.p.mean_pressure - mx[:, :, 0])
+        return member_solve(lhs, self.p.mean_pressure - mx[:, :, 0])
 
     def _solve_krylov(self, a: BatchedMatrix, rhs: torch.Tensor, rtol, maxiter):
         """PCG on the superposition columns, then the level conditions. The transfer columns d_c

@@ -128,16 +128,37 @@ class BlockJacobi:
     @classmethod
     def build(cls, a: BatchedMatrix, n1: int, tissue: SeparableInverse, tissue_diag_extra: torch.Tensor):
         """``tissue_diag_extra`` [B, n_cells]: the tissue diagonal beyond the grid operator."""
-        return cls(n1, torch.linalg.inv(a.dense_block(n1)), tissue, tissue_diag_extra.mean(dim=1))
+        return cls(n1, member_inverse(a.dense_block(n1)), tissue, tissue_diag_extra.mean(dim=1))
 
     def __call__(self, r: torch.Tensor) -> torch.Tensor:
-        return torch.cat([self.vessel_inverse @ r[:, : self.n1], self.tissue(r[:, self.n1:], self.shift)], dim=1)
+        return torch.cat([member_matmul(self.vessel_inverse, r[:, : self.n1]), self.tissue(r[:, self.n1:], self.shift)],
+                         dim=1)
 
 
 @dataclass
 class KrylovInfo:
     iterations: int
     relative_residual: torch.Tensor  # [B, K] in the 1/sqrt(diag)-weighted norm
+
+
+def member_matmul(a: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``a [B, m, n] @ x [B, n, K]`` as products summed over ``n`` in one fixed order per member, so that a
+    member's result is bitwise the same at any position in any batch (chunk invariance). Batched BLAS
+    (MKL) takes paths that depend on each member's memory alignment, which differs with its position:
+    on an AVX2 CPU a member's pressures moved in the last bits with the batch it was solved in."""
+    return (a[..., None] * x[:, None]).sum(dim=2)
+
+
+def member_inverse(a: torch.Tensor) -> torch.Tensor:
+    """The inverse of every ``[n, n]`` member of ``a [B, n, n]``, member by member: LAPACK factorises each in a
+    freshly allocated buffer, so (unlike one batched call, see :func:`member_matmul`) the result does not
+    depend on the member's position in the batch."""
+    return torch.stack([torch.linalg.inv(m) for m in a.unbind(0)])
+
+
+def member_solve(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a [B, n, n] x = b [B, n]`` member by member (:func:`member_inverse`)."""
+    return torch.stack([torch.linalg.solve(m, v) for m, v in zip(a.unbind(0), b.unbind(0))])
 
 
 def _wnorm(r, w):
@@ -214,7 +235,7 @@ def bicgstab(matvec, precond, b: torch.Tensor, weight: torch.Tensor, x0: torch.T
         t = matvec(sh)
         omega = (t * s).sum(dim=1) / safe((t * t).sum(dim=1))
         step = alpha[:, None] * ph + omega[:, None] * sh
-        x = x + active[:, None] * step
+        x = torch.where(active[:, None] > 0, x + step, x)  # a frozen member's step may be non-finite
         r = torch.where(active[:, None] > 0, s - omega[:, None] * t, r)
         rho = rho_new
     return x, KrylovInfo(it, _wnorm(b - matvec(x), weight) / bn)

@@ -263,11 +263,14 @@ class OxygenTransport:
 
     def _newton(self, c, ops, step=None, rtol=1e-11, max_newton=60):
         """Damped Newton: per member the step is halved until the weighted residual decreases;
-        pO2 is kept in [0, inlet value] (maximum principle of the continuous problem)."""
+        pO2 is kept in [0, inlet value] (maximum principle of the continuous problem). A member stops (keeps
+        its iterate) once its relative change is below ``rtol``, so its result does not depend on how many
+        iterations the other members of the batch need (chunk invariance)."""
         krylov = 0
         lo, hi = 0.0, self.p.po2_inlet
         weight = None  # fixed for the whole solve so that the merit function is one function
         res = self.residual(c, ops, step)
+        live = torch.ones(c.shape[0], dtype=torch.bool, device=c.device)
         for it in range(1, max_newton + 1):
             jac, tdiag = self.jacobian(c, ops, step)
             pre = BlockJacobi.build(jac, self.n1, self.tissue_inverse, tdiag)
@@ -281,13 +284,14 @@ class OxygenTransport:
             for _ in range(12):
                 trial = (c + lam[:, None] * dc).clamp(lo, hi)
                 r_new = self.residual(trial, ops, step)
-                worse = (r_new * weight).norm(dim=1) > merit
+                worse = ((r_new * weight).norm(dim=1) > merit) & live
                 if not bool(worse.any()):
                     break
                 lam = torch.where(worse, 0.5 * lam, lam)
             change = (trial - c).abs().amax(dim=1) / trial.abs().amax(dim=1).clamp_min(1e-300)
-            c, res = trial, r_new
-            if float(change.max()) < rtol:
+            c, res = torch.where(live[:, None], trial, c), torch.where(live[:, None], r_new, res)
+            live = live & ~(change < rtol)
+            if not bool(live.any()):
                 return c, it, krylov
         raise RuntimeError(f"oxygen Newton solve did not converge in {max_newton} iterations")
 
