@@ -24,10 +24,12 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command, or of the command ``only`` alone (its module is the only one imported:
+    ``figures`` imports matplotlib, ``run`` the coupled model, a second or more of start-up each)."""
     parser = _Parser(prog="ngvu", description="ngvu-torch: batched 3D-1D-0D NGVU model")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    for name in COMMANDS:
+    for name in COMMANDS if only is None else (only,):
         try:
             mod = importlib.import_module(f"ngvu_torch.commands.{name}")
         except ModuleNotFoundError as e:
@@ -41,7 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # a named command parses with its own module only; anything else (help, a typo) with every command's
+    args = build_parser(argv[0] if argv and argv[0] in COMMANDS else None).parse_args(argv)
     try:
         return int(args._run(args) or 0)
     except ConfigError as e:
