@@ -2,10 +2,15 @@
 (eager and compiled) at padded batch widths, the per-window cost of the vascular block, and the compile time
 (the first interval minus a steady one). Run each mode in a fresh process; ``--cold`` points inductor at an
 empty cache first (the cold compile time that ``auto`` assumes), without it the persistent cache is used.
+``--paced-batches`` times the event-paced synapse instead (``stepping = paced``, the ``PACED_*`` constants): wall
+seconds per simulated ms of a batch of single-unit members from rest over ``--paced-ms``, beside the expected
+cost of ``compile="auto"`` (:func:`ngvu_torch.cell.synapse.paced_costs`, over both intervals) and the batch and
+column steps per ms.
 
     python benchmarks/compile_cost.py [--widths 64 1024] [--steps 500] [--compiled] [--cold] [--preset paper]
+    python benchmarks/compile_cost.py --paced-batches 1 50 1000 [--paced-ms 200] [--compiled]
 
-Prints one line per width and writes benchmarks/results/compile_cost_{eager,compiled}.json.
+Prints one line per width (batch) and writes benchmarks/results/compile_cost_{eager,compiled}[_paced].json.
 """
 
 from __future__ import annotations
@@ -62,6 +67,40 @@ def measure(width: int, steps: int, compiled: bool, preset: str) -> dict:
             "vascular_compile_s": vas_first - vas_s}
 
 
+def measure_paced(batch: int, duration_ms: float, compiled: bool) -> dict:
+    """Wall seconds per simulated ms of ``batch`` paced single-unit members over two intervals of ``duration_ms``
+    from rest (the first holds the compile, and the response to the stimulus pulses at t = 0), the column steps
+    per ms of the second, and the expected eager and compiled costs per ms over both intervals
+    (:func:`~ngvu_torch.cell.synapse.paced_costs`)."""
+    ps = load_params(syn_mod.SUBMODELS, "paper")
+    model = syn_mod.SynapseModel()
+    req = RunRequest(member_ids=torch.arange(batch), n_units=1, duration_s=2 * duration_ms * 1e-3,
+                     record=("v_pre_glu",), record_dt_ms=1.0, compile=compiled, options={"stepping": "paced"})
+    with single_thread("cpu"):
+        s = model.init(ps, req)
+        batch_steps = [0]
+        if not compiled:  # eager: count the batch steps (the compiled loop runs them inside one graph)
+            step = s.stepper.step
+            s.stepper.step = lambda *a: (batch_steps.__setitem__(0, batch_steps[0] + 1), step(*a))[1]
+        t0 = time.perf_counter()
+        model.advance(s, duration_ms * 1e-3)
+        first = elapsed(t0, "first paced interval")
+        first_steps, k0 = batch_steps[0], s.clock[1][:batch].sum()
+        t0 = time.perf_counter()
+        model.advance(s, duration_ms * 1e-3)
+        wall = elapsed(t0, "paced interval")
+        column_steps = float(s.clock[1][:batch].sum() - k0)
+        if not compiled:
+            s.stepper.step = step
+    expect = dict(zip(("eager", "compiled"), (c / (2 * duration_ms) for c in syn_mod.paced_costs(batch, 2 * duration_ms))))
+    return {"batch": batch, "compiled": compiled, "duration_ms": duration_ms, "s_per_ms": wall / duration_ms,
+            "first_s_per_ms": first / duration_ms, "compile_s": first - wall,
+            "column_steps_per_ms": column_steps / batch / duration_ms,
+            "batch_steps_per_ms": (batch_steps[0] - first_steps) / duration_ms if not compiled else None,
+            "first_batch_steps_per_ms": first_steps / duration_ms if not compiled else None,
+            "expected_eager_s_per_ms": expect["eager"], "expected_compiled_s_per_ms": expect["compiled"]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--widths", type=int, nargs="+", default=[64, 1024])
@@ -69,8 +108,22 @@ def main() -> None:
     ap.add_argument("--compiled", action="store_true")
     ap.add_argument("--cold", action="store_true", help="an empty inductor cache (set before torch is imported)")
     ap.add_argument("--preset", default="paper", choices=("paper", "seed"))
+    ap.add_argument("--paced-batches", type=int, nargs="+", help="time the paced synapse at these batches instead")
+    ap.add_argument("--paced-ms", type=float, default=200.0, help="simulated ms per paced interval")
     args = ap.parse_args()
     rows = []
+    mode = "compiled" if args.compiled else "eager"
+    if args.paced_batches:
+        for b in args.paced_batches:
+            r = measure_paced(b, args.paced_ms, args.compiled) | {"load_average": os.getloadavg()[0]}
+            rows.append(r)
+            print(f"batch {b:>6} paced {mode:>8}: {r['s_per_ms'] * 1e3:8.2f} ms per simulated ms (first interval, from "
+                  f"rest: {r['first_s_per_ms'] * 1e3:.2f}; expected over both {r[f'expected_{mode}_s_per_ms'] * 1e3:.2f}), "
+                  f"{r['column_steps_per_ms']:.2f} column steps per ms"
+                  + ("" if args.compiled else f", batch steps per ms {r['batch_steps_per_ms']:.2f} (first interval "
+                     f"{r['first_batch_steps_per_ms']:.2f})") + f", load {r['load_average']:.1f}", flush=True)
+        write(rows, f"compile_cost_{mode}_paced.json", args.cold)
+        return
     for w in args.widths:
         r = measure(w, args.steps, args.compiled, args.preset)
         r["load_average"] = os.getloadavg()[0]
@@ -78,9 +131,13 @@ def main() -> None:
         print(f"width {w:>6} {'compiled' if args.compiled else 'eager':>8}: synapse step {r['synapse_step_s'] * 1e6:9.1f} us"
               f" (first interval +{r['synapse_compile_s']:.1f} s), vascular window {r['vascular_window_s'] * 1e3:8.1f} ms"
               f" (first +{r['vascular_compile_s']:.1f} s), load {r['load_average']:.1f}", flush=True)
-    out = Path(__file__).resolve().parent / "results" / f"compile_cost_{'compiled' if args.compiled else 'eager'}.json"
+    write(rows, f"compile_cost_{mode}.json", args.cold)
+
+
+def write(rows: list, name: str, cold: bool) -> None:
+    out = Path(__file__).resolve().parent / "results" / name
     out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps({"rows": rows, "torch": torch.__version__, "cold": args.cold}, indent=1))
+    out.write_text(json.dumps({"rows": rows, "torch": torch.__version__, "cold": cold}, indent=1))
     print(f"wrote {out}")
 
 

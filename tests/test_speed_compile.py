@@ -50,10 +50,12 @@ def test_auto_compiles_the_unit_when_the_eager_time_exceeds_the_compile_time(dur
 
 
 @pytest.mark.parametrize("duration_s, members, compiles", [
-    (1.0, 1, False),  # the default `ngvu cell`, paced: ~40 s eager against a 4-min cold compile
+    (1.0, 1, False),  # the default `ngvu cell`, paced: ~32 s eager against a 4-min cold compile
     (3.0, 1, False),
+    (2.0, 50, False),  # measured 51 s eager for the synapse (stop 25); the costs before expected 333 s and compiled
     (60.0, 50, True),  # the paper case of issue 15
-    (0.5, 1024, True),
+    (0.5, 1024, False),  # ~2700 eager batch steps of 24 ms (~80 s with the vascular windows) against ~5 min
+    (5.0, 1024, True),
 ])
 def test_auto_rule_of_the_paced_step(duration_s, members, compiles):
     m = UnitModel()
@@ -61,8 +63,8 @@ def test_auto_rule_of_the_paced_step(duration_s, members, compiles):
     req = _request(members, duration_s, options={})  # paper's default: paced
     eager, compiled, compile_s = m.run_costs(ps, req)
     assert m.auto_compile(ps, req) is compiles
-    if (duration_s, members) == (1.0, 1):  # measured: 36 s eager for the synapse (docs/synapse.md)
-        assert 30 < eager < 60 and compile_s > 200
+    if (duration_s, members) == (1.0, 1):  # measured: 27-28 s eager for the synapse, 4.4 s vascular (stop 25)
+        assert 25 < eager < 45 and compile_s > 200
     fixed_eager, fixed_compiled, _ = m.run_costs(ps, _request(members, duration_s))
     assert compiled < fixed_compiled / (3 if members <= 64 else 1)  # measured: x4.9 at 50 units
     if members == 1:

@@ -244,28 +244,34 @@ _STEPPERS: dict = {}  # (options, dt, parameter names, compile) -> Stepper
 EAGER_STEP = StepCost(fixed=9.3e-3, per_column=2.5e-6)  # Python dispatch-bound
 COMPILED_STEP = StepCost(fixed=4e-5, per_column=1.5e-6)  # one C++ while_loop per interval
 COMPILE_S = 110.0  # s: trace, lowering and C++ build of the interval loop, cold cache
-# stepping = paced (this 2-core CPU, nothing else running, paper, float64): a 1-s run took 36 s eager at 1 unit,
-# 187 s eager and 1.72 s compiled at 50 units (width 64), after a cold compile of 250 s; a column took 1.7 steps
-# per ms on average. The batch steps until its slowest column is through, so the batch steps per ms grow with the
-# columns, up to the fixed step's 50; a column costs only its own steps where the moving columns are gathered.
-PACED_EAGER_STEP = StepCost(fixed=0.025, per_column=4e-6)  # one batch step (~1000 small ops); per column-step
-# (measured before the stacked rows and inference mode; an eager batch step is now 11-13 ms at width 64 and
-# 24 ms at 1024, stop 24: the eager lock-step batch does not fit this per-column-step form; to be refitted)
-PACED_COMPILED_STEP = StepCost(fixed=1e-4, per_column=1.2e-5)
+# stepping = paced (benchmarks/compile_cost.py --paced-batches, this 2-core CPU, nothing else running, paper,
+# float64, stop 25). The batch steps until its slowest column is through an interval (the others wait), so the batch
+# steps per ms grow slowly with the columns: 1.9, 2.3, 2.4, 3.0 and 4.6 at 1, 8, 50, 200 and 1024 columns in a
+# quiet stretch (0.25-1 s), 3.0-8.2 in the first 0.25-0.5 s (the response to the stimulus pulses at t = 0, about
+# 1000 extra steps); a column took 1.6-1.9 steps per ms. Eager: a batch step costs the whole (gathered) batch,
+# 7-8.5 ms up to 256 columns and 13-16 ms at 1024 (dispatch-bound). Compiled: the batch steps at ``fixed`` and each
+# column's own steps at ``per_column`` (1.72 s for 1 s of 50 units, width 64, after a cold compile of 250 s).
+PACED_EAGER_STEP = StepCost(fixed=8e-3, per_column=8e-6)  # one batch step (~1400 small ops) at a padded width
+PACED_COMPILED_STEP = StepCost(fixed=1.8e-4, per_column=1.2e-5)  # per batch step; per column-step
 PACED_COMPILE_S = 240.0
 PACED_COLUMN_STEPS_PER_MS = 1.7
+PACED_START_STEPS = 1000.0  # the batch steps of the response to the stimulus pulses at t = 0
 
 
-def paced_steps_per_ms(batch: int) -> float:
-    """Expected batch steps per ms of a paced batch of ``batch`` columns (1.6 at 1 column, 6.5 at 50; the
-    measurements above), at most the fixed step's 50."""
-    return min(50.0, 1.5 + 0.1 * batch)
+def paced_batch_steps(batch: int, duration_ms: float) -> float:
+    """Expected batch steps of a paced run of ``batch`` columns over ``duration_ms`` from rest: 2.0 batch^0.12 per
+    ms (the measurements above; 2.0 rather than 1.9 at one column for the pulses every 8-10 s) and
+    :data:`PACED_START_STEPS`, at most the fixed step's 50 per ms."""
+    return min(50.0 * duration_ms, duration_ms * 2.0 * batch**0.12 + PACED_START_STEPS)
 
 
-def paced_cost(cost: StepCost, batch: int, duration_ms: float) -> float:
-    """Expected seconds of a paced run: the batch steps at ``cost.fixed`` and the columns' own steps at
-    ``cost.per_column``."""
-    return duration_ms * (paced_steps_per_ms(batch) * cost.fixed + PACED_COLUMN_STEPS_PER_MS * batch * cost.per_column)
+def paced_costs(batch: int, duration_ms: float) -> tuple[float, float]:
+    """Expected seconds ``(eager, compiled)`` of a paced run (compile excluded): eager, every batch step at
+    :data:`PACED_EAGER_STEP` of the padded width; compiled, the batch steps at ``PACED_COMPILED_STEP.fixed`` and
+    the columns' own steps at ``PACED_COMPILED_STEP.per_column``."""
+    steps = paced_batch_steps(batch, duration_ms)
+    return (steps * PACED_EAGER_STEP(batch), steps * PACED_COMPILED_STEP.fixed
+            + PACED_COLUMN_STEPS_PER_MS * batch * duration_ms * PACED_COMPILED_STEP.per_column)
 
 
 class Synapse:
@@ -670,13 +676,11 @@ class SynapseModel(DriverBase):
 
     def run_costs(self, params, request) -> tuple[float, float, float]:
         """Expected seconds of the run ``(eager, compiled, compile)`` from the measured :data:`EAGER_STEP`,
-        :data:`COMPILED_STEP` and :data:`COMPILE_S` (one free core, float64); paced: from
-        :func:`paced_steps_per_ms` and the ``PACED_*`` costs."""
+        :data:`COMPILED_STEP` and :data:`COMPILE_S` (one free core, float64); paced: :func:`paced_costs` and
+        :data:`PACED_COMPILE_S`."""
         batch = request.members * request.n_units
         if options_for(params.preset, **request.options).stepping is Stepping.PACED:
-            ms = request.duration_s * 1e3
-            return (paced_cost(PACED_EAGER_STEP, batch, ms), paced_cost(PACED_COMPILED_STEP, batch, ms),
-                    PACED_COMPILE_S)
+            return (*paced_costs(batch, request.duration_s * 1e3), PACED_COMPILE_S)
         n = request.duration_s * 1e3 / self.dt_ms(params, request)
         return n * EAGER_STEP(batch), n * COMPILED_STEP(batch), COMPILE_S
 
