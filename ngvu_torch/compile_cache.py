@@ -40,10 +40,24 @@ class CompileFallbackWarning(RuntimeWarning):
     """Compiling failed; the run goes on eagerly with the results of ``compile=False``."""
 
 
+def _user_set() -> str | None:
+    """``$TORCHINDUCTOR_CACHE_DIR`` where the user set it: not where it holds torch's own ``/tmp`` default, which
+    inductor writes into the environment the first time it looks up its cache (before :func:`enable` where
+    something compiled or imported inductor's code cache first)."""
+    value = os.environ.get(ENV)
+    if not value:
+        return None
+    try:
+        from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+    except ImportError:  # a torch without that module: every value counts as the user's
+        return value
+    return None if os.path.abspath(value) == os.path.abspath(default_cache_dir()) else value
+
+
 def cache_dir() -> Path:
-    """The persistent inductor cache: ``$TORCHINDUCTOR_CACHE_DIR`` where set, else the user's ngvu-torch cache
-    (:func:`ngvu_torch.data.user_cache_dir`) ``/inductor``."""
-    if os.environ.get(ENV):
+    """The persistent inductor cache: ``$TORCHINDUCTOR_CACHE_DIR`` where the user set it, else the user's
+    ngvu-torch cache (:func:`ngvu_torch.data.user_cache_dir`) ``/inductor``."""
+    if _user_set():
         return Path(os.environ[ENV])
     from .data import user_cache_dir
 
@@ -51,7 +65,7 @@ def cache_dir() -> Path:
 
 
 def enable() -> Path | None:
-    """Point inductor at :func:`cache_dir` (unless ``TORCHINDUCTOR_CACHE_DIR`` is set) and let it cache the
+    """Point inductor at :func:`cache_dir` (unless the user set ``TORCHINDUCTOR_CACHE_DIR``) and let it cache the
     ``while_loop`` graphs of the stepper; returns the directory (None where the user cache cannot be created:
     then torch's default stays). Call before the first compile."""
     from .errors import ConfigError
@@ -61,7 +75,7 @@ def enable() -> Path | None:
     except ConfigError:
         path = None
     else:
-        os.environ.setdefault(ENV, str(path))
+        os.environ[ENV] = str(path)
     import torch._inductor.config as inductor_config
 
     inductor_config.unsafe_marked_cacheable_functions.setdefault("torch.ops.higher_order.while_loop",

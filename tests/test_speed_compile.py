@@ -104,6 +104,13 @@ def test_cache_goes_to_the_user_cache_unless_the_user_set_it(tmp_path, monkeypat
     assert while_loop_op.cacheable()  # the stepper's while_loop graphs go into the FX graph cache
     monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "mine"))
     assert compile_cache.enable() == tmp_path / "mine" and os.environ[compile_cache.ENV] == str(tmp_path / "mine")
+    # torch's own /tmp default, written into the environment by an inductor cache lookup before enable(): ours wins
+    from torch._inductor.runtime.cache_dir_utils import cache_dir, default_cache_dir
+
+    monkeypatch.delenv(compile_cache.ENV)
+    assert cache_dir() == os.path.abspath(default_cache_dir()) == os.environ[compile_cache.ENV]
+    assert compile_cache.enable() == tmp_path / "cache" / "inductor"
+    assert os.environ[compile_cache.ENV] == str(tmp_path / "cache" / "inductor")
 
 
 def _no_compiler(fn, **options):
