@@ -8,7 +8,7 @@ cost of ``compile="auto"`` (:func:`ngvu_torch.cell.synapse.paced_costs`, over bo
 column steps per ms.
 
     python benchmarks/compile_cost.py [--widths 64 1024] [--steps 500] [--compiled] [--cold] [--preset paper]
-    python benchmarks/compile_cost.py --paced-batches 1 50 1000 [--paced-ms 200] [--compiled]
+    python benchmarks/compile_cost.py --paced-batches 1 50 1000 [--paced-ms 500] [--paced-window-ms 50] [--compiled]
 
 Prints one line per width (batch) and writes benchmarks/results/compile_cost_{eager,compiled}[_paced].json.
 """
@@ -67,9 +67,11 @@ def measure(width: int, steps: int, compiled: bool, preset: str) -> dict:
             "vascular_compile_s": vas_first - vas_s}
 
 
-def measure_paced(batch: int, duration_ms: float, compiled: bool) -> dict:
+def measure_paced(batch: int, duration_ms: float, compiled: bool, window_ms: float) -> dict:
     """Wall seconds per simulated ms of ``batch`` paced single-unit members over two intervals of ``duration_ms``
-    from rest (the first holds the compile, and the response to the stimulus pulses at t = 0), the column steps
+    from rest (the first holds the compile, and the response to the stimulus pulses at t = 0), each advanced in
+    windows of ``window_ms`` (the unit's 50-ms exchange windows: every column ends each window, so the batch
+    steps until the slowest column is through it), the column steps
     per ms of the second, and the expected eager and compiled costs per ms over both intervals
     (:func:`~ngvu_torch.cell.synapse.paced_costs`)."""
     ps = load_params(syn_mod.SUBMODELS, "paper")
@@ -82,12 +84,15 @@ def measure_paced(batch: int, duration_ms: float, compiled: bool) -> dict:
         if not compiled:  # eager: count the batch steps (the compiled loop runs them inside one graph)
             step = s.stepper.step
             s.stepper.step = lambda *a: (batch_steps.__setitem__(0, batch_steps[0] + 1), step(*a))[1]
+        windows = [window_ms * 1e-3] * int(duration_ms // window_ms)  # the unit's exchange windows
         t0 = time.perf_counter()
-        model.advance(s, duration_ms * 1e-3)
+        for w in windows:
+            model.advance(s, w)
         first = elapsed(t0, "first paced interval")
         first_steps, k0 = batch_steps[0], s.clock[1][:batch].sum()
         t0 = time.perf_counter()
-        model.advance(s, duration_ms * 1e-3)
+        for w in windows:
+            model.advance(s, w)
         wall = elapsed(t0, "paced interval")
         column_steps = float(s.clock[1][:batch].sum() - k0)
         if not compiled:
@@ -109,13 +114,16 @@ def main() -> None:
     ap.add_argument("--cold", action="store_true", help="an empty inductor cache (set before torch is imported)")
     ap.add_argument("--preset", default="paper", choices=("paper", "seed"))
     ap.add_argument("--paced-batches", type=int, nargs="+", help="time the paced synapse at these batches instead")
-    ap.add_argument("--paced-ms", type=float, default=200.0, help="simulated ms per paced interval")
+    ap.add_argument("--paced-ms", type=float, default=500.0, help="simulated ms per paced interval")
+    ap.add_argument("--paced-window-ms", type=float, default=SLOW_DT_MS,
+                    help="the synapse advances in windows of this length (default: the unit's exchange window)")
     args = ap.parse_args()
     rows = []
     mode = "compiled" if args.compiled else "eager"
     if args.paced_batches:
         for b in args.paced_batches:
-            r = measure_paced(b, args.paced_ms, args.compiled) | {"load_average": os.getloadavg()[0]}
+            r = measure_paced(b, args.paced_ms, args.compiled, args.paced_window_ms)
+            r |= {"load_average": os.getloadavg()[0], "window_ms": args.paced_window_ms}
             rows.append(r)
             print(f"batch {b:>6} paced {mode:>8}: {r['s_per_ms'] * 1e3:8.2f} ms per simulated ms (first interval, from "
                   f"rest: {r['first_s_per_ms'] * 1e3:.2f}; expected over both {r[f'expected_{mode}_s_per_ms'] * 1e3:.2f}), "

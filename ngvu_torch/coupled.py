@@ -61,6 +61,7 @@ import torch
 
 from .cell import synapse as syn_mod
 from .cell.unit import SLOW_DT_MS, SLOW_DT_S, SUBMODELS as UNIT_SUBMODELS, VARIABLES as UNIT_VARIABLES, UnitModel
+from .compile_cache import pays
 from .errors import ConfigError
 from .integrate import status as st
 from .micro import driver as micro_driver
@@ -392,8 +393,10 @@ class CoupledModel(DriverBase):
         return DEFAULT_RECORD
 
     def auto_compile(self, params, request) -> bool:
-        o = self.parse_options(request.options)
-        return o["units"] == "full" and self.unit.auto_compile(params, self._unit_request(params, request, o, 1))
+        """Compile where it pays for full units (:meth:`run_costs`, the calibration included); never for
+        vascular or frozen units."""
+        costs = self.run_costs(params, request)
+        return costs is not None and pays(*costs)
 
     def run_costs(self, params, request):
         """Expected seconds ``(eager, compiled, compile)`` with full units: the units of every case

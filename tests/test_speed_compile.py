@@ -52,9 +52,9 @@ def test_auto_compiles_the_unit_when_the_eager_time_exceeds_the_compile_time(dur
 @pytest.mark.parametrize("duration_s, members, compiles", [
     (1.0, 1, False),  # the default `ngvu cell`, paced: ~32 s eager against a 4-min cold compile
     (3.0, 1, False),
-    (2.0, 50, False),  # measured 51 s eager for the synapse (stop 25); the costs before expected 333 s and compiled
+    (2.0, 50, False),  # ~90 s eager for the synapse (stop 25); the costs before expected 333 s and compiled
     (60.0, 50, True),  # the paper case of issue 15
-    (0.5, 1024, False),  # ~2700 eager batch steps of 24 ms (~80 s with the vascular windows) against ~5 min
+    (0.5, 1024, False),  # ~5400 eager batch steps of ~20 ms (~2 min with the vascular windows) against ~5 min
     (5.0, 1024, True),
 ])
 def test_auto_rule_of_the_paced_step(duration_s, members, compiles):
@@ -164,3 +164,15 @@ def test_every_benchmark_times_through_the_shared_clock():
         assert "perf_counter() -" not in text, path.name  # raw differences print unchecked times
         if "perf_counter" in text:
             assert "from _timing import" in text, path.name
+
+
+def test_auto_compiles_the_readme_main_job():
+    """`ngvu run` on its default scenario (50 units of the shipped network, 4 s and a 4-s calibration, paced):
+    ~450 s expected eager (a cold eager run took 11 min 13 s, stop 25) against ~5 min of cold compiles."""
+    from ngvu_torch.coupled import CoupledModel
+
+    m = CoupledModel()
+    ps = load_params(m.submodels, "paper")
+    req = m.request(ps, member_ids=torch.arange(1), duration_s=4.0, record=["radius"])
+    eager, compiled, compile_s = m.run_costs(ps, req)
+    assert m.auto_compile(ps, req) and 350 < eager < 700 and compile_s + compiled < 0.8 * eager

@@ -245,24 +245,25 @@ EAGER_STEP = StepCost(fixed=9.3e-3, per_column=2.5e-6)  # Python dispatch-bound
 COMPILED_STEP = StepCost(fixed=4e-5, per_column=1.5e-6)  # one C++ while_loop per interval
 COMPILE_S = 110.0  # s: trace, lowering and C++ build of the interval loop, cold cache
 # stepping = paced (benchmarks/compile_cost.py --paced-batches, this 2-core CPU, nothing else running, paper,
-# float64, stop 25). The batch steps until its slowest column is through an interval (the others wait), so the batch
-# steps per ms grow slowly with the columns: 1.9, 2.3, 2.4, 3.0 and 4.6 at 1, 8, 50, 200 and 1024 columns in a
-# quiet stretch (0.25-1 s), 3.0-8.2 in the first 0.25-0.5 s (the response to the stimulus pulses at t = 0, about
-# 1000 extra steps); a column took 1.6-1.9 steps per ms. Eager: a batch step costs the whole (gathered) batch,
-# 7-8.5 ms up to 256 columns and 13-16 ms at 1024 (dispatch-bound). Compiled: the batch steps at ``fixed`` and each
-# column's own steps at ``per_column`` (1.72 s for 1 s of 50 units, width 64, after a cold compile of 250 s).
-PACED_EAGER_STEP = StepCost(fixed=8e-3, per_column=8e-6)  # one batch step (~1400 small ops) at a padded width
-PACED_COMPILED_STEP = StepCost(fixed=1.8e-4, per_column=1.2e-5)  # per batch step; per column-step
+# float64, stop 25). The unit advances its synapse in 50-ms exchange windows and every column ends each window, so
+# per window the batch steps until its slowest column is through it: 1.9, 4.2, 5.8 and 7.7 batch steps per ms at
+# 1, 8, 50 and 200 columns over 0.5-1 s (3.0-9.6 over the first 0.5 s: about 1000 more for the response to the
+# stimulus pulses at t = 0); a column took 1.6-1.9 steps per ms (in one long interval the batch took only 1.9-4.6
+# steps per ms at 1-1024 columns). Eager: a batch step costs the whole batch, 7.5-9 ms at 64-256 columns and about
+# 24 ms at 1024 (dispatch-bound). Compiled: the batch steps at ``fixed`` and each column's own steps at
+# ``per_column`` (1.72 s for 1 s of 50 units, width 64, after a cold compile of 250 s).
+PACED_EAGER_STEP = StepCost(fixed=8e-3, per_column=1.2e-5)  # one batch step (~1400 small ops) at a padded width
+PACED_COMPILED_STEP = StepCost(fixed=1e-4, per_column=1.2e-5)  # per batch step; per column-step
 PACED_COMPILE_S = 240.0
 PACED_COLUMN_STEPS_PER_MS = 1.7
 PACED_START_STEPS = 1000.0  # the batch steps of the response to the stimulus pulses at t = 0
 
 
 def paced_batch_steps(batch: int, duration_ms: float) -> float:
-    """Expected batch steps of a paced run of ``batch`` columns over ``duration_ms`` from rest: 2.0 batch^0.12 per
-    ms (the measurements above; 2.0 rather than 1.9 at one column for the pulses every 8-10 s) and
-    :data:`PACED_START_STEPS`, at most the fixed step's 50 per ms."""
-    return min(50.0 * duration_ms, duration_ms * 2.0 * batch**0.12 + PACED_START_STEPS)
+    """Expected batch steps of a paced run of ``batch`` columns over ``duration_ms`` from rest in 50-ms windows:
+    1.9 + ln(batch) per ms (the measurements above) and :data:`PACED_START_STEPS`, at most the fixed step's 50 per
+    ms."""
+    return min(50.0 * duration_ms, duration_ms * (1.9 + math.log(batch)) + PACED_START_STEPS)
 
 
 def paced_costs(batch: int, duration_ms: float) -> tuple[float, float]:
