@@ -80,30 +80,36 @@ def measure_paced(batch: int, duration_ms: float, compiled: bool, window_ms: flo
                      record=("v_pre_glu",), record_dt_ms=1.0, compile=compiled, options={"stepping": "paced"})
     with single_thread("cpu"):
         s = model.init(ps, req)
-        batch_steps = [0]
+        batch_steps = 0
+        step = s.stepper.step
+
+        def counted(*a):
+            nonlocal batch_steps
+            batch_steps += 1
+            return step(*a)
+
         if not compiled:  # eager: count the batch steps (the compiled loop runs them inside one graph)
-            step = s.stepper.step
-            s.stepper.step = lambda *a: (batch_steps.__setitem__(0, batch_steps[0] + 1), step(*a))[1]
+            s.stepper.step = counted
         windows = [window_ms * 1e-3] * int(duration_ms // window_ms)  # the unit's exchange windows
         t0 = time.perf_counter()
         for w in windows:
             model.advance(s, w)
         first = elapsed(t0, "first paced interval")
-        first_steps, k0 = batch_steps[0], s.clock[1][:batch].sum()
+        first_steps, k0 = batch_steps, s.clock[1][:batch].sum()
         t0 = time.perf_counter()
         for w in windows:
             model.advance(s, w)
         wall = elapsed(t0, "paced interval")
         column_steps = float(s.clock[1][:batch].sum() - k0)
-        if not compiled:
-            s.stepper.step = step
-    expect = dict(zip(("eager", "compiled"), (c / (2 * duration_ms) for c in syn_mod.paced_costs(batch, 2 * duration_ms))))
+        s.stepper.step = step
+    eager_s, compiled_s = syn_mod.paced_costs(batch, 2 * duration_ms)
     return {"batch": batch, "compiled": compiled, "duration_ms": duration_ms, "s_per_ms": wall / duration_ms,
             "first_s_per_ms": first / duration_ms, "compile_s": first - wall,
             "column_steps_per_ms": column_steps / batch / duration_ms,
-            "batch_steps_per_ms": (batch_steps[0] - first_steps) / duration_ms if not compiled else None,
+            "batch_steps_per_ms": (batch_steps - first_steps) / duration_ms if not compiled else None,
             "first_batch_steps_per_ms": first_steps / duration_ms if not compiled else None,
-            "expected_eager_s_per_ms": expect["eager"], "expected_compiled_s_per_ms": expect["compiled"]}
+            "expected_eager_s_per_ms": eager_s / (2 * duration_ms),
+            "expected_compiled_s_per_ms": compiled_s / (2 * duration_ms)}
 
 
 def main() -> None:
@@ -125,9 +131,9 @@ def main() -> None:
             r = measure_paced(b, args.paced_ms, args.compiled, args.paced_window_ms)
             r |= {"load_average": os.getloadavg()[0], "window_ms": args.paced_window_ms}
             rows.append(r)
-            print(f"batch {b:>6} paced {mode:>8}: {r['s_per_ms'] * 1e3:8.2f} ms per simulated ms (first interval, from "
-                  f"rest: {r['first_s_per_ms'] * 1e3:.2f}; expected over both {r[f'expected_{mode}_s_per_ms'] * 1e3:.2f}), "
-                  f"{r['column_steps_per_ms']:.2f} column steps per ms"
+            print(f"batch {b:>6} paced {mode:>8}: {r['s_per_ms'] * 1e3:8.2f} ms per simulated ms (first interval, "
+                  f"from rest: {r['first_s_per_ms'] * 1e3:.2f}; expected over both "
+                  f"{r[f'expected_{mode}_s_per_ms'] * 1e3:.2f}), {r['column_steps_per_ms']:.2f} column steps per ms"
                   + ("" if args.compiled else f", batch steps per ms {r['batch_steps_per_ms']:.2f} (first interval "
                      f"{r['first_batch_steps_per_ms']:.2f})") + f", load {r['load_average']:.1f}", flush=True)
         write(rows, f"compile_cost_{mode}_paced.json", args.cold)

@@ -256,7 +256,8 @@ def test_a_member_solution_does_not_depend_on_its_place_in_the_batch():
     flow = CoupledFlow(net, Grid3D.around(net.nodes, 8), FlowParams.from_params(ps))
     assert flow.n1 % 2 == 1
     r0 = torch.as_tensor(net.radii)
-    radii = torch.stack([r0, 1.1 * r0, r0 * torch.as_tensor(np.random.default_rng(2).uniform(0.9, 1.1, net.n_segments))])
+    jitter = torch.as_tensor(np.random.default_rng(2).uniform(0.9, 1.1, net.n_segments))
+    radii = torch.stack([r0, 1.1 * r0, r0 * jitter])
     oxygen = OxygenTransport(flow, OxygenParams.from_params(ps, "paper"))
 
     def solve(r):

@@ -37,7 +37,8 @@ from ..units import CM3_TO_M3, M_TO_UM, MMHG_TO_PA
 from .boundary import FlowBoundary, flow_boundary
 from .coupling import SurfaceCoupling, surface_coupling
 from .grid import Grid3D
-from .linalg import BatchedMatrix, BlockJacobi, Pattern, SeparableInverse, cg, direct_solve, member_matmul, member_solve
+from .linalg import (BatchedMatrix, BlockJacobi, Pattern, SeparableInverse, cg, direct_solve, member_matmul,
+                     member_solve)
 from .network import Network
 
 

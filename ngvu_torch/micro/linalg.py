@@ -131,8 +131,8 @@ class BlockJacobi:
         return cls(n1, member_inverse(a.dense_block(n1)), tissue, tissue_diag_extra.mean(dim=1))
 
     def __call__(self, r: torch.Tensor) -> torch.Tensor:
-        return torch.cat([member_matmul(self.vessel_inverse, r[:, : self.n1]), self.tissue(r[:, self.n1:], self.shift)],
-                         dim=1)
+        vessel = member_matmul(self.vessel_inverse, r[:, : self.n1])
+        return torch.cat([vessel, self.tissue(r[:, self.n1:], self.shift)], dim=1)
 
 
 @dataclass
