@@ -34,8 +34,10 @@ can be unstable, vasomotion) and scales R0_pas and the initial radius by R_seg /
 shear term (``nitric_oxide.wss_radius_factor = 0``, set by this model in two-way) the wall equations
 are homogeneous of degree one in (R, R0_pas), so the scaled replay has exactly the segment radius
 as its time mean over W; the spontaneous astrocytic oscillations and the radius fluctuations they
-cause are kept. Cost: the synapse over W once more (the run re-steps the same streams) and one
-vascular replay over W. ``seed`` starts from the authors' initial state (no calibration), as their
+cause are kept. The synapse is stepped only once: a run without stimulus replays the calibration's
+synapse over W (:class:`SynapseTape`: its outputs, the representative unit's records and traces, the
+recorded synapse variables; bitwise what stepping it again gives) and goes on from its state at W, so
+the calibration costs one vascular replay over W (with a stimulus, the synapse over W once more). ``seed`` starts from the authors' initial state (no calibration), as their
 pipeline does; ``units = "vascular"`` (the vascular block alone at its default astrocytic Ca, no
 synapse) is calibrated by its rest at the baseline inputs; ``"frozen"`` holds the network radii.
 
@@ -61,7 +63,7 @@ import torch
 
 from .cell import synapse as syn_mod
 from .cell.unit import SLOW_DT_MS, SLOW_DT_S, SUBMODELS as UNIT_SUBMODELS, VARIABLES as UNIT_VARIABLES, UnitModel
-from .compile_cache import pays
+from .compile_cache import StepCost, pays
 from .errors import ConfigError
 from .integrate import status as st
 from .micro import driver as micro_driver
@@ -90,6 +92,11 @@ DEFAULT_RECORD = tuple(NETWORK_VARIABLES)
 TRACE_VARIABLES = ("v_pre_glu", "v_pre_gaba", "epsc", "ipsc", "psp", "glu_cleft", "gaba_cleft", "glu_free",
                    "gaba_free")
 TRACE_DT_MS = 0.1  # fine synapse traces of the representative unit
+# One trace piece beyond the synapse's own steps (at the padded batch width): the piece ends every column's step
+# and observes the fast variables. Measured (stop 26, this 2-core CPU, nothing else running, 50 units of the
+# default network, the first second): eager 47.5 s untraced, 149.8 s traced; compiled 2.1 s, 17.8 s.
+TRACE_PIECE_EAGER = StepCost(fixed=9.4e-3, per_column=1.2e-5)  # 10.2 ms at 64 columns
+TRACE_PIECE_COMPILED = StepCost(fixed=0.83e-3, per_column=1.2e-5)  # 1.6 ms at 64 columns
 CASES = ("stimulus", "control")
 COUPLINGS = ("two-way", "one-way")
 UNIT_KINDS = ("full", "vascular", "frozen")
@@ -251,6 +258,7 @@ class CoupledState:
     vtk: object = None
     vtk_next_s: float = 0.0
     info: dict = field(default_factory=dict)  # calibration and arterial facts for the dataset attributes
+    tape: "SynapseTape | None" = None  # the calibration's synapse over [0, W], replayed by a run without stimulus
 
 
 class CoupledModel(DriverBase):
@@ -273,6 +281,7 @@ class CoupledModel(DriverBase):
     grain_name = "the coupling interval"
     record_unit = "beat"
     record_dt_ms = 1000.0  # replaced by the coupling interval in request()
+    replay = True  # a run without stimulus replays the calibration's synapse over W (False: steps it again, bitwise)
 
     def __init__(self):
         self.unit = UnitModel()
@@ -400,17 +409,35 @@ class CoupledModel(DriverBase):
 
     def run_costs(self, params, request):
         """Expected seconds ``(eager, compiled, compile)`` with full units: the units of every case
-        (:meth:`UnitModel.run_costs`) times 1 + W / duration for the calibration (the synapse over W once more
-        and one vascular replay of W); None for vascular or frozen units (the flow and oxygen solves have no
-        cost model, so such runs stay in one process by default)."""
+        (:meth:`UnitModel.run_costs`), the representative unit's trace pieces (:data:`TRACE_PIECE_EAGER`,
+        :data:`TRACE_PIECE_COMPILED`) and the calibration, one vascular replay of W plus, with a stimulus, the
+        synapse over W once more (without, the run replays the calibration's synapse); None for vascular or
+        frozen units (the flow and oxygen solves have no cost model, so such runs stay in one process by
+        default)."""
         o = self.parse_options(request.options)
         if o["units"] != "full":
             return None
         cases = 2 if o["control"] else 1
-        eager, compiled, compile_s = self.unit.run_costs(params, self._unit_request(params, request, o, cases))
+        unit_req = self._unit_request(params, request, o, cases)
+        eager, compiled, compile_s = self.unit.run_costs(params, unit_req)
+        if o["representative"]:
+            pieces = min(o["trace_s"], request.duration_s) * 1e3 / TRACE_DT_MS
+            batch = unit_req.members * unit_req.n_units
+            eager, compiled = eager + pieces * TRACE_PIECE_EAGER(batch), compiled + pieces * TRACE_PIECE_COMPILED(batch)
         w = min(request.duration_s, o["calibration_s"]) if o["calibrate"] and params.preset == "paper" else 0.0
-        scale = 1.0 + w / request.duration_s
-        return eager * scale, compiled * scale, compile_s
+        if not w:
+            return eager, compiled, compile_s
+        calib = replace(self._unit_request(params, request, o, 1, stimulus=False), duration_s=w)
+        c_eager, c_compiled = self.unit.vascular_costs(calib)
+        if not self._replays(o):
+            s_eager, s_compiled, _ = self.unit.synapse.run_costs(params, self.unit._synapse_request(calib))
+            c_eager, c_compiled = c_eager + s_eager, c_compiled + s_compiled
+        return eager + c_eager, compiled + c_compiled, compile_s
+
+    def _replays(self, o) -> bool:
+        """Whether the run replays the calibration's synapse over W: always without a stimulus (the calibration
+        steps the same streams without it)."""
+        return self.replay and o["stimulus"] is None
 
     @staticmethod
     def part_options(options: dict, first: bool) -> dict:
@@ -513,17 +540,19 @@ class CoupledModel(DriverBase):
         with _timed(info, "flow_oxygen_init"):
             micro = self.micro.init(params, micro_req)
         radius = torch.as_tensor(net.radii_um, dtype=request.dtype, device=request.device).expand(m * cases, -1).clone()
-        units = None
+        units = tape = None
         if o["units"] != "frozen":
             with _timed(info, "units_init_calibration"):
-                units = self._init_units(params, request, o, cases, micro, info)
+                units, tape = self._init_units(params, request, o, cases, micro, info)
         state = CoupledState(units, micro, q0.to(request.device), q_sub.to(request.device), radius, cases, dt_s,
-                             info=info)
+                             info=info, tape=tape)
         self._info = info
+        if tape is not None:
+            state.trace, state.trace_t = tape.trace, list(tape.trace_t)
         if units is not None:
             state.radius_um = self._unit_radius(state)
             self._set_flow(state, state.q0)
-        info["representative_segment"] = self._rep_index(state)
+        info["representative_segment"] = self._rep_index(micro)
         if o["vtk_dir"] is not None:
             from .vtk import VtkSeries
 
@@ -570,19 +599,26 @@ class CoupledModel(DriverBase):
             from .cell.unit import _vascular_state
 
             info["calibration"] = "vascular rest at the baseline inputs" if params.preset == "paper" else "none"
-            return _vascular_state(vparams, req, params.preset, request.compile)
+            return _vascular_state(vparams, req, params.preset, request.compile), None
         window = min(o["calibration_s"], request.duration_s)
         if params.preset != "paper" or not o["calibrate"] or window < SLOW_DT_S:
             info["calibration"] = ("rest at the baseline inputs and smc_ec.ca_astro_rest" if params.preset == "paper"
                                    else "none (the authors' initial state)")
-            return self.unit.init(vparams, req)
+            return self.unit.init(vparams, req), None
         # the synapse alone over the window, without stimulus (the control's streams), then one vascular replay
-        # of the astrocyte's own Ca trajectory from the rest at the baseline inputs (calibrate)
-        drive = synapse_drive(self.unit, vparams, self._unit_request(params, request, o, 1, stimulus=False), window,
-                              progress=request.progress)
+        # of the astrocyte's own Ca trajectory from the rest at the baseline inputs (calibrate); a run without
+        # stimulus replays that synapse path (with the representative unit's records) instead of stepping it again
+        replay = self._replays(o)
+        rep = self._rep_index(micro) if o["representative"] else None  # the trace pieces, as the run steps them
+        record = [n for n in request.record if n in syn_mod.VARIABLES] if replay else []
+        tape = synapse_drive(self.unit, vparams, self._unit_request(params, request, o, 1, stimulus=False), window,
+                             rep=rep, trace_s=o["trace_s"], record=record, progress=request.progress)
         state = self.unit.init(vparams, req)
-        calibrate(state.vascular, drive, req.inputs["radius_um"].reshape(-1), cases, info)
-        return state
+        calibrate(state.vascular, tape, req.inputs["radius_um"].reshape(-1), cases, info)
+        if not replay:
+            return state, None
+        state.synapse = tape.state
+        return state, tape
 
     # ------------------------------------------------------------------ advance
     def advance(self, state: CoupledState, duration_s: float, inputs=None) -> CoupledState:
@@ -631,48 +667,58 @@ class CoupledModel(DriverBase):
                 UnitModel.vascular_window(units, {})
             return
         self.unit._hold(units.vascular, shaped)
-        rep = self._rep_index(state) if o["representative"] else None
+        rep = self._rep_index(state.micro) if o["representative"] else None
+        v = units.vascular
         for _ in range(round(duration_s / SLOW_DT_S)):
-            tracing = rep is not None and state.t_s < o["trace_s"] - 1e-9
-            u = self._synapse_window(state, rep, tracing)
-            UnitModel.vascular_window(units.vascular, u)
+            k = round(state.t_s / SLOW_DT_S)
+            if state.tape is not None and k < state.tape.windows:
+                u = {n: x[k].to(device=v.y.device, dtype=v.y.dtype) for n, x in state.tape.inputs.items()}
+            else:
+                u = self._synapse_window(state, rep, rep is not None and state.t_s < o["trace_s"] - 1e-9)
+            UnitModel.vascular_window(v, u)
             state.t_s += SLOW_DT_S
             if rep is not None:
                 self._record_rep(state, rep)
         state.t_s -= duration_s  # the interval loop counts the time
 
     def _synapse_window(self, state, rep, tracing: bool):
-        """One exchange window of the synapse; in the trace period in pieces of :data:`TRACE_DT_MS` with the
-        representative unit's fast variables recorded after each (the window sums are added up)."""
+        """One exchange window of the synapse (:func:`traced_window` in the trace period)."""
         if not tracing:
             return self.unit.synapse_window(state.units)
-        pieces = round(SLOW_DT_MS / TRACE_DT_MS)
-        syn = self.unit.synapse
-        s = state.units.synapse
-        total = None
-        for i in range(pieces):
-            s = syn.advance(s, SLOW_DT_S / pieces)
-            total = dict(s.sums) if total is None else {k: total[k] + v for k, v in s.sums.items()}
-            obs = syn.observe(s, TRACE_VARIABLES)
-            for name in TRACE_VARIABLES:
-                state.trace.setdefault(name, []).append(obs[name][:, rep].clone())
-            state.trace_t.append(state.t_s + (i + 1) * TRACE_DT_MS * 1e-3)
-        s.sums = total
+        s = traced_window(self.unit.synapse, state.units.synapse, rep, state.t_s, state.trace, state.trace_t)
         state.units.synapse = s
         state.units.vascular.code = st.merge(state.units.vascular.code, s.code[: s.batch])
         return self.unit.window_inputs(s)
 
+    def _synapse_obs(self, state, names, rep=None) -> dict[str, torch.Tensor]:
+        """Synapse variables ``names`` at ``state.t_s``, ``[B, n]`` (or ``[B]`` of the unit ``rep``): from the tape
+        while it covers the time, else from the synapse in flight."""
+        tape, j = state.tape, round(state.t_s / SLOW_DT_S)
+        if tape is not None and j <= tape.windows:
+            if j == 0:
+                raise RuntimeError("coupled: the synapse is observed at the end of a window only")
+            return {n: (tape.rep if rep is not None else tape.record)[n][j - 1] for n in names}
+        obs = self.unit.synapse.observe(state.units.synapse, names)
+        return obs if rep is None else {n: x[:, rep] for n, x in obs.items()}
+
+    def _unit_obs(self, state, names, rep=None) -> dict[str, torch.Tensor]:
+        """Unit variables ``names`` (the vascular block's and the synapse's, :meth:`UnitModel.observe`)."""
+        out = self.unit._observe_vascular(state.units.vascular, names)
+        if rep is not None:
+            out = {n: x[:, rep] for n, x in out.items()}
+        out |= self._synapse_obs(state, [n for n in names if n in syn_mod.VARIABLES], rep)
+        return {n: out[n] for n in names}
+
     def _record_rep(self, state, rep) -> None:
-        names = list(UNIT_VARIABLES)
-        obs = self.unit.observe(state.units, names)
-        for name in names:
-            state.rep.setdefault(name, []).append(obs[name][:, rep].clone())
+        for name, x in self._unit_obs(state, list(UNIT_VARIABLES), rep).items():
+            state.rep.setdefault(name, []).append(x.clone())
         state.rep_t.append(state.t_s)
 
-    def _rep_index(self, state) -> int:
+    @staticmethod
+    def _rep_index(micro) -> int:
         """The representative unit: the inflow segment of the component with the largest inlet radius."""
-        bc = state.micro.flow.bc
-        r = state.micro.flow.net.radii[bc.inlet_segment]
+        bc = micro.flow.bc
+        r = micro.flow.net.radii[bc.inlet_segment]
         return int(bc.inlet_segment[int(np.argmax(r))])
 
     def _unit_radius(self, state) -> torch.Tensor:
@@ -730,7 +776,7 @@ class CoupledModel(DriverBase):
         unit_obs = {}
         if unit_names:
             unit_obs = (self.unit._observe_vascular(state.units, unit_names) if self._opts["units"] == "vascular"
-                        else self.unit.observe(state.units, unit_names))
+                        else self._unit_obs(state, unit_names))
         out = {}
         for n in names:
             if n in unit_obs:
@@ -829,36 +875,96 @@ def _unit_kind_variables(kind: str) -> tuple[str, ...]:
 
 
 # ---------------------------------------------------------------------------- calibration
-def synapse_drive(unit: UnitModel, params, request, window_s: float, progress: bool = False) -> dict:
-    """The synapse of every unit of ``request`` alone over ``window_s``: its outputs to the vascular block per
-    exchange window, ``ca_astro`` (uM) and ``glu_cleft`` (mM) ``[windows, batch]`` (float64, on the CPU), and
-    the synapse status ``code`` ``[batch]``."""
+@dataclass
+class SynapseTape:
+    """The synapse of every unit over the calibration window [0, W], stepped once (:func:`synapse_drive`):
+    its outputs to the vascular block per exchange window, ``inputs`` ``ca_astro`` (uM) and ``glu_cleft``
+    (mM) ``[windows, batch]`` (float64, on the CPU); the synapse variables at the window ends t_j = j * 50 ms
+    (j = 1 ... windows, row j - 1) of the representative unit, ``rep`` ``{name: [windows, members]}``, and of
+    every unit, ``record`` ``{name: [windows, members, n_units]}``; the representative unit's fine traces over the
+    first ``trace_s`` (``trace``, ``trace_t``); the synapse ``state`` at W and its status ``code`` ``[batch]``.
+    A run without stimulus replays it instead of stepping the same streams again (bitwise the same)."""
+
+    inputs: dict
+    rep: dict
+    record: dict
+    trace: dict
+    trace_t: list
+    state: object
+    code: torch.Tensor
+
+    @property
+    def windows(self) -> int:
+        return self.inputs["ca_astro"].shape[0]
+
+
+def traced_window(syn, s, rep: int, t_s: float, trace: dict, trace_t: list):
+    """One exchange window of the synapse state ``s`` from ``t_s`` in pieces of :data:`TRACE_DT_MS`, the
+    representative unit's fast variables (:data:`TRACE_VARIABLES`) appended to ``trace`` and their times to
+    ``trace_t`` after each piece; the window sums are added up. Returns the new state."""
+    pieces = round(SLOW_DT_MS / TRACE_DT_MS)
+    total = None
+    for i in range(pieces):
+        s = syn.advance(s, SLOW_DT_S / pieces)
+        total = dict(s.sums) if total is None else {k: total[k] + v for k, v in s.sums.items()}
+        obs = syn.observe(s, TRACE_VARIABLES)
+        for name in TRACE_VARIABLES:
+            trace.setdefault(name, []).append(obs[name][:, rep].clone())
+        trace_t.append(t_s + (i + 1) * TRACE_DT_MS * 1e-3)
+    s.sums = total
+    return s
+
+
+def synapse_drive(unit: UnitModel, params, request, window_s: float, *, rep: int | None = None,
+                  trace_s: float = 0.0, record=(), progress: bool = False) -> SynapseTape:
+    """The synapse of every unit of ``request`` alone over ``window_s`` as a :class:`SynapseTape`: with ``rep``
+    (the representative unit's index) also its synapse variables of :data:`UNIT_VARIABLES` and its fine traces
+    over the first ``trace_s`` (stepped in the trace pieces as a run steps them), and ``record`` (synapse
+    variables) of every unit."""
     from tqdm.auto import tqdm
 
+    syn = unit.synapse
     n_win = round(window_s / SLOW_DT_S)
-    s = unit.synapse.init(params, unit._synapse_request(request))
-    out = {k: torch.empty(n_win, s.batch, dtype=torch.float64) for k in ("ca_astro", "glu_cleft")}
+    s = syn.init(params, unit._synapse_request(request))
+    inputs = {k: torch.empty(n_win, s.batch, dtype=torch.float64) for k in ("ca_astro", "glu_cleft")}
+    rep_names = [n for n in UNIT_VARIABLES if n in syn_mod.VARIABLES] if rep is not None else []
+    kept = {"rep": {n: [] for n in rep_names}, "record": {n: [] for n in record}}
+    trace, trace_t = {}, []
+
+    def keep(s):
+        obs = syn.observe(s, list(dict.fromkeys(rep_names + list(record))))
+        for n in rep_names:
+            kept["rep"][n].append(obs[n][:, rep].clone())
+        for n in record:
+            kept["record"][n].append(obs[n].clone())
+
     with tqdm(total=n_win, desc="calibration (synapse)", unit="window", disable=not progress, leave=False) as bar:
         for k in range(n_win):
-            s = unit.synapse.advance(s, SLOW_DT_S)
+            t = k * SLOW_DT_S
+            if rep is not None and t < trace_s - 1e-9:
+                s = traced_window(syn, s, rep, t, trace, trace_t)
+            else:
+                s = syn.advance(s, SLOW_DT_S)
             for name, v in unit.window_inputs(s).items():
-                out[name][k] = v.double().cpu()
+                inputs[name][k] = v.double().cpu()
+            keep(s)
             bar.update(1)
-    out["code"] = s.code[: s.batch].cpu()
-    return out
+    stacked = {key: {n: torch.stack(v) for n, v in d.items()} for key, d in kept.items()}
+    return SynapseTape(inputs, stacked["rep"], stacked["record"], trace, trace_t, s, s.code[: s.batch].cpu())
 
 
-def calibrate(v, drive: dict, target_um: torch.Tensor, cases: int, info: dict) -> None:
-    """Scale the calibrated rest of the vascular state ``v`` (``cases`` copies of the batch of ``drive``) so that
-    the time-mean radius of a replay with the synapse outputs ``drive`` equals ``target_um`` (module docstring):
-    R0_pas and the initial radius times R_seg / mean(R), exact for the degree-one homogeneous wall."""
+def calibrate(v, tape: SynapseTape, target_um: torch.Tensor, cases: int, info: dict) -> None:
+    """Scale the calibrated rest of the vascular state ``v`` (``cases`` copies of the batch of ``tape``) so that
+    the time-mean radius of a replay with the synapse outputs of ``tape`` equals ``target_um`` (module
+    docstring): R0_pas and the initial radius times R_seg / mean(R), exact for the degree-one homogeneous wall."""
     from .cell import vascular as vas_mod
 
     dev, dtype = v.y.device, v.y.dtype
+    drive = tape.inputs
     n_win = drive["ca_astro"].shape[0]
     tile = lambda x: x.repeat(cases).to(device=dev, dtype=dtype)  # noqa: E731  (the control shares the calibration)
     i_r = vas_mod.SCHEMA.idx["radius"]
-    y, code = v.y.clone(), st.merge(v.code.clone(), drive["code"].repeat(cases).to(dev))
+    y, code = v.y.clone(), st.merge(v.code.clone(), tape.code.repeat(cases).to(dev))
     r_sum = torch.zeros(y.shape[1], dtype=torch.float64, device=dev)
     for k in range(n_win):
         u = {"ca_astro": tile(drive["ca_astro"][k]), "glu_cleft": tile(drive["glu_cleft"][k])}

@@ -17,7 +17,7 @@ import xarray as xr
 import ngvu_torch as ngvu
 from ngvu_torch.arterial.pica import PicaBeat, sub_step_inflows
 from ngvu_torch.cli import main
-from ngvu_torch.coupled import parse_stimulus
+from ngvu_torch.coupled import CoupledModel, parse_stimulus
 from ngvu_torch.errors import ConfigError
 from ngvu_torch.micro.synthetic import synthetic_network
 from ngvu_torch.models import get_model
@@ -160,6 +160,26 @@ def test_seed_one_way_radii_equal_ngvu_cell(net):
                        options=FAST | {"coupling": "one-way", "coupling_dt_s": 0.05, "oxygen_dt_s": 0.05, "trace_s": 0.0})
     cell = ngvu.simulate("unit", **run, record_dt_ms=50.0)
     assert np.array_equal(ds.radius.values, cell.radius.values)
+
+
+def test_the_replayed_synapse_is_bitwise_the_stepped_one(net, monkeypatch):
+    """Without stimulus a calibrated run replays the calibration's synapse over W (SynapseTape) instead of
+    stepping the same streams again: the radii, flows, recorded synapse variables and the representative
+    unit's records and fine traces are bitwise those of a run that steps it again (paper, 12 units, W = 0.05 s
+    of a 0.1-s run: past W the synapse goes on from the tape's state; traces over the first 0.05 s)."""
+    kw = dict(preset="paper", network=net, duration_s=0.1, compile=False,
+              record=["radius", "flow", "ca_astro", "v_pre_glu", "release_events_glu"],
+              options=FAST | {"coupling_dt_s": 0.05, "oxygen_dt_s": 0.05, "calibration_s": 0.05, "trace_s": 0.05})
+    runs = []
+    for replay in (True, False):
+        monkeypatch.setattr(CoupledModel, "replay", replay)
+        runs.append(ngvu.simulate("coupled", **kw))
+    a, b = runs
+    assert sorted(a.data_vars) == sorted(b.data_vars)
+    assert "trace_v_pre_glu" in a and "unit_ca_astro" in a and a.ca_astro.sizes["time"] == 2
+    for name in a.data_vars:
+        assert np.array_equal(a[name].values, b[name].values, equal_nan=True), name
+    assert float(a.ca_astro.std("time").max()) > 0  # the synapse moves
 
 
 def test_stimulus_specs(net):

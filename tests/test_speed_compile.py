@@ -167,12 +167,13 @@ def test_every_benchmark_times_through_the_shared_clock():
 
 
 def test_auto_compiles_the_readme_main_job():
-    """`ngvu run` on its default scenario (50 units of the shipped network, 4 s and a 4-s calibration, paced):
-    ~450 s expected eager (a cold eager run took 11 min 13 s, stop 25) against ~5 min of cold compiles."""
+    """`ngvu run` on its default scenario (50 units of the shipped network, 4 s and a 4-s calibration, paced, the
+    synapse stepped once, a 1-s trace): ~340 s expected eager against ~5 min of cold compiles. Measured cold
+    (stop 26): eager 360 s (units, trace and calibration 291 s), compiled 279 s."""
     from ngvu_torch.coupled import CoupledModel
 
     m = CoupledModel()
     ps = load_params(m.submodels, "paper")
     req = m.request(ps, member_ids=torch.arange(1), duration_s=4.0, record=["radius"])
     eager, compiled, compile_s = m.run_costs(ps, req)
-    assert m.auto_compile(ps, req) and 350 < eager < 700 and compile_s + compiled < 0.8 * eager
+    assert m.auto_compile(ps, req) and 300 < eager < 450 and compile_s + compiled < eager

@@ -164,9 +164,14 @@ class UnitModel(_CellDriver):
         vascular window per :data:`SLOW_DT_MS` (:data:`VASCULAR_EAGER`, :data:`VASCULAR_COMPILED`) and the
         compile of the vascular right-hand side (:data:`VASCULAR_COMPILE_S`)."""
         eager, compiled, compile_s = self.synapse.run_costs(params, self._synapse_request(request))
+        v_eager, v_compiled = self.vascular_costs(request)
+        return eager + v_eager, compiled + v_compiled, compile_s + VASCULAR_COMPILE_S
+
+    @staticmethod
+    def vascular_costs(request) -> tuple[float, float]:
+        """Expected seconds ``(eager, compiled)`` of the vascular windows of ``request`` (compile excluded)."""
         windows, batch = request.duration_s / SLOW_DT_S, request.members * request.n_units
-        return (eager + windows * VASCULAR_EAGER(batch), compiled + windows * VASCULAR_COMPILED(batch),
-                compile_s + VASCULAR_COMPILE_S)
+        return windows * VASCULAR_EAGER(batch), windows * VASCULAR_COMPILED(batch)
 
     def auto_compile(self, params, request) -> bool:
         """Compile when it pays (:func:`ngvu_torch.compile_cache.pays` of :meth:`run_costs`): a 1-s fixed-step
