@@ -10,11 +10,18 @@
   direct solve (``splu``) per member: member 0's Newton iteration count times one measured scipy
   factor-and-solve of its system (:func:`speed`), with the largest pO2 difference between the torch and
   the scipy-Newton solution beside it (scipy only on ``--scipy-grids``).
+* ``timestep``: the implicit-Euler oxygen step of the coupled loop (``oxygen_dt_s``). From the steady
+  state at the network radii the radii change once by a factor U(1 - ``--change``, 1 + ``--change``) per
+  segment (default 3 %: the size of the units' spontaneous and evoked swings) and the pO2 follows over
+  ``--duration`` s with each of ``--dts`` against a reference step ``--dt-ref``: the largest pO2 error
+  (every vessel node and tissue cell, each whole second), the pO2 change itself for scale, Newton and Krylov
+  iterations per step and seconds per simulated second.
 
     OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py reference --grid 32 --points 16
     OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py convergence --preset paper
     OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py speed --grids 32 --batches 1 8 64   # ~20 min
     OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py speed --grids 64 --batches 1   # torch only, ~2 min
+    OMP_NUM_THREADS=1 python benchmarks/oxygen_solve.py timestep   # ~4 min
 
 Prints JSON lines and writes benchmarks/results/oxygen_<mode>.json.
 """
@@ -169,9 +176,57 @@ def speed(args) -> dict:
     return {"rows": rows}
 
 
+def timestep(args) -> dict:
+    net = read_network(SHARED / "brain99_network.dgf")
+    ps = load_params(["micro", *PRESET_SUBMODELS])
+    flow = CoupledFlow(net, Grid3D.around(net.nodes, args.grid), FlowParams.from_params(ps), device=args.device)
+    ox = OxygenTransport(flow, OxygenParams.from_params(ps, args.preset))
+    r0 = torch.as_tensor(net.radii, device=args.device)[None]
+    st = ox.steady(flow.solve(r0), r0)
+    c0 = torch.cat([st.po2_vessel, st.po2_tissue], dim=1)
+    rng = np.random.default_rng(2)
+    radii = r0 * torch.as_tensor(rng.uniform(1 - args.change, 1 + args.change, net.n_segments), device=args.device)
+    ops = ox.operators(flow.solve(radii), radii)
+    marks = np.arange(1, int(round(args.duration)) + 1, dtype=float)
+
+    def run(dt: float) -> dict:
+        steps = round(args.duration / dt)
+        if abs(steps * dt - args.duration) > 1e-9 or abs(1.0 / dt - round(1.0 / dt)) > 1e-9:
+            raise SystemExit(f"--dts/--dt-ref {dt}: must divide 1 s and the duration")
+        c, its, kr, at = c0, 0, 0, []
+        t = time.perf_counter()
+        for k in range(1, steps + 1):
+            c, it, kk = ox.step(c, ops, dt)
+            its, kr = its + it, kr + kk
+            if abs(k * dt - round(k * dt)) < 1e-9:
+                at.append(c)
+        return {"dt_s": dt, "states": torch.stack(at), "s_per_sim_s": elapsed(t, f"oxygen dt {dt}") / args.duration,
+                "newton_per_step": its / steps, "krylov_per_newton": kr / max(its, 1)}
+
+    ref = run(args.dt_ref)
+    change = float((ref["states"] - c0[None]).abs().amax()) * PA_TO_MMHG
+    rows = []
+    for dt in args.dts:
+        r = run(dt)
+        err = (r.pop("states") - ref["states"]).abs().amax(dim=(1, 2)) * PA_TO_MMHG
+        rows.append(r | {"max_err_mmhg": dict(zip(marks.tolist(), err.tolist())),
+                         "max_change_mmhg": change, "dt_ref_s": args.dt_ref})
+        print(json.dumps(rows[-1]), flush=True)
+    ref.pop("states")
+    head = ("dt_s", "s_per_sim_s", "newton_per_step", "krylov_per_newton")
+    print(" | ".join(head + tuple(f"err_t{m:g}_mmhg" for m in marks)))
+    for r in rows:
+        print(" | ".join(f"{r[k]:.4g}" for k in head) + " | " +
+              " | ".join(f"{e:.3g}" for e in r["max_err_mmhg"].values()))
+    print(f"reference dt {args.dt_ref:g} s: {ref['s_per_sim_s']:.4g} s per simulated s; "
+          f"largest pO2 change after the radius step {change:.3g} mmHg")
+    return {"grid": args.grid, "preset": args.preset, "change": args.change, "duration_s": args.duration,
+            "reference": ref, "rows": rows}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("mode", choices=("reference", "convergence", "speed"))
+    ap.add_argument("mode", choices=("reference", "convergence", "speed", "timestep"))
     ap.add_argument("--grid", type=int, default=32)
     ap.add_argument("--grids", type=int, nargs="+", help="convergence: default 16 32 64; speed: default --grid")
     ap.add_argument("--points", type=int, default=16, help="Green's tissue points per side")
@@ -181,11 +236,15 @@ def main() -> None:
     ap.add_argument("--scipy-grids", type=int, nargs="*", default=[32],
                     help="speed: the grids where scipy is timed (one SuperLU factorisation of the 64^3 system took "
                          "about 29 min of this CPU)")
+    ap.add_argument("--dts", type=float, nargs="+", default=[1.0, 0.5, 0.25, 0.1], help="timestep: steps in s")
+    ap.add_argument("--dt-ref", type=float, default=0.02, help="timestep: the reference step in s")
+    ap.add_argument("--change", type=float, default=0.03, help="timestep: relative radius change per segment")
+    ap.add_argument("--duration", type=float, default=2.0, help="timestep: simulated s")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    out = {"reference": reference, "convergence": convergence, "speed": speed}[args.mode](args)
+    out = {"reference": reference, "convergence": convergence, "speed": speed, "timestep": timestep}[args.mode](args)
     print(json.dumps(out, indent=1))
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / f"oxygen_{args.mode}.json").write_text(json.dumps(out, indent=2))

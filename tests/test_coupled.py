@@ -239,6 +239,9 @@ def test_cli_store_figures_and_vtk(tmp_path):
     assert (tmp_path / "vtk" / "network.pvd").is_file() and (tmp_path / "vtk" / "tissue.pvd").is_file()
     assert main(["run", "--units", "frozen", "--out", str(out), "--no-progress"]) == 2  # exists
     assert main(["run", "--record", "nope", "--out", str(tmp_path / "x.zarr")]) == 2
+    assert main(["run", "--oxygen-dt", "0.3", "--out", str(tmp_path / "x.zarr")]) == 2  # 1 s is no multiple
+    assert main(["run", "--oxygen-dt", "-1", "--out", str(tmp_path / "x.zarr")]) == 2
+    assert not (tmp_path / "x.zarr").exists()
 
 
 @pytest.mark.skipif(not LONG, reason="full NGVU units over 60 s (about 10 min of one core); run with NGVU_LONG=1 "

@@ -15,6 +15,7 @@ import numpy as np
 from ..backend import DTYPES, parse_device, parse_dtype
 from ..coupled import COUPLINGS, INFLOWS, OPTIONS, UNIT_KINDS, VARIABLES, parse_stimulus
 from ..errors import ConfigError, check_range
+from ..micro.driver import OPTIONS as MICRO_DEFAULTS
 from ..integrate import status as st
 from ..outputs import prepare_output, write_dataset
 from ..params.loader import parse_overrides
@@ -60,6 +61,8 @@ def add_arguments(p) -> None:
     p.add_argument("--calibration", type=float, default=OPTIONS["calibration_s"], metavar="S",
                    help="calibration window in s (default: min(duration, 60))")
     p.add_argument("--grid", type=int, default=32, help="tissue cells per side (default 32)")
+    p.add_argument("--oxygen-dt", type=float, metavar="S", help="implicit-Euler oxygen step in s (default "
+                   f"{MICRO_DEFAULTS['oxygen_dt_s']:g}; the coupling interval must be a multiple; docs/micro.md)")
     p.add_argument("--oxygen-preset", choices=("paper", "seed", "secomb"),
                    help="oxygen transport (default: the run's --preset; docs/micro.md)")
     p.add_argument("--dt", type=float, help="synapse step in ms (default: paper 0.02, seed 0.01)")
@@ -87,6 +90,8 @@ def options(args) -> dict:
             "stimulus": parse_stimulus(args.stimulus)} | stepping_options(args)
     if args.oxygen_preset is not None:
         opts["oxygen_preset"] = args.oxygen_preset
+    if args.oxygen_dt is not None:
+        opts["oxygen_dt_s"] = args.oxygen_dt
     if args.coupling_dt is not None:
         opts["coupling_dt_s"] = args.coupling_dt
     if args.vtk:
