@@ -57,7 +57,7 @@ def main(argv=None) -> int:
                      "unit_s_per_wall_s": unit_s / wall, "x_authors_0d": unit_s * AUTHORS_S_PER_UNIT_S / wall,
                      "mean_radius_rel_err_max": float(np.abs(rel - 1).max()),
                      "status": [int(s) for s in ds.status.values]})
-    keys = sorted({k for r in rows for k in r if k.endswith("_s") and k != "wall_s"})
+    keys = sorted({k for r in rows for k in r if k.endswith("_s") and k not in ("wall_s", "unit_s_per_wall_s")})
     head = ["members", "wall_s", *keys, "unit_s_per_wall_s", "x_authors_0d", "mean_radius_rel_err_max"]
     print(f"coupled model, network {network}, {args.duration:g} s, paper preset, two-way, compiled units")
     print(" | ".join(head))
