@@ -5,6 +5,12 @@ I/O) and the seed authors' pipeline beside it (295 s of Octave per vessel-second
 
     python benchmarks/coupled_throughput.py                       # paper scenario (brain99 if fetched)
     python benchmarks/coupled_throughput.py --duration 4 --members 1 4    # a quick look
+    python benchmarks/coupled_throughput.py --duration 10 --members 1 --baseline   # with the synapse stepped twice
+
+``--baseline`` also runs each member count the way the model ran before the calibration's synapse was
+replayed (``CoupledModel.replay = False``: the run steps the synapse again over the calibration window),
+after a warm-up run of one beat per member count, so that neither row pays the process's one-time tracing
+of the compiled steps (its time is printed).
 
 Accuracy beside the speed: every segment's time-mean radius / network radius (baseline calibration).
 """
@@ -31,20 +37,28 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--members", type=int, nargs="+", default=[1, 16])
     ap.add_argument("--network", default=None, help="default: brain99 if fetched, else synthetic:0")
+    ap.add_argument("--baseline", action="store_true", help="also run with the synapse stepped again (no replay)")
     ap.add_argument("--json", default=str(Path(__file__).parent / "results" / "coupled_throughput.json"))
     args = ap.parse_args(argv)
 
     import ngvu_torch as ngvu
+    from ngvu_torch.coupled import CoupledModel
     from ngvu_torch.data import cache_state
     from ngvu_torch.outputs import write_dataset
 
     network = args.network or ("brain99" if cache_state("brain99") == "cached" else "synthetic:0")
     rows = []
-    for m in args.members:
+    if args.baseline:
+        for m in args.members:
+            t0 = time.perf_counter()
+            ngvu.simulate("coupled", members=m, duration_s=1.0, options={"network": network}, compile=True)
+            print(f"warm-up, {m} member(s), one beat (tracing of the compiled steps): {elapsed(t0):.1f} s", flush=True)
+    for m, replay in [(m, r) for m in args.members for r in ((True, False) if args.baseline else (True,))]:
+        CoupledModel.replay = replay
         t0 = time.perf_counter()
         ds = ngvu.simulate("coupled", members=m, duration_s=args.duration, options={"network": network},
                            compile=True, progress=True)
-        wall = elapsed(t0, f"{m} members")
+        wall = elapsed(t0, f"{m} members, replay {replay}")
         t1 = time.perf_counter()
         with tempfile.TemporaryDirectory() as d:
             write_dataset(ds, Path(d) / "run.zarr")
@@ -52,19 +66,21 @@ def main(argv=None) -> int:
         timing = json.loads(ds.attrs["coupled"]).get("timing_s", {})
         rel = (ds.radius.mean("time") / ds.segment_radius).values
         unit_s = m * ds.sizes["segment"] * args.duration
-        rows.append({"members": m, "wall_s": wall, "io_s": io, **{f"{k}_s": checked(v, k) for k, v in timing.items()
+        rows.append({"members": m, "replay": replay, "wall_s": wall, "io_s": io, **{f"{k}_s": checked(v, k) for k, v in timing.items()
                                                                    if v > 0},
                      "unit_s_per_wall_s": unit_s / wall, "x_authors_0d": unit_s * AUTHORS_S_PER_UNIT_S / wall,
                      "mean_radius_rel_err_max": float(np.abs(rel - 1).max()),
                      "status": [int(s) for s in ds.status.values]})
     keys = sorted({k for r in rows for k in r if k.endswith("_s") and k not in ("wall_s", "unit_s_per_wall_s")})
-    head = ["members", "wall_s", *keys, "unit_s_per_wall_s", "x_authors_0d", "mean_radius_rel_err_max"]
+    head = ["members", "replay", "wall_s", *keys, "unit_s_per_wall_s", "x_authors_0d", "mean_radius_rel_err_max"]
     print(f"coupled model, network {network}, {args.duration:g} s, paper preset, two-way, compiled units")
     print(" | ".join(head))
     for r in rows:
         print(" | ".join(f"{r.get(k, 0):.4g}" if isinstance(r.get(k, 0), float) else str(r.get(k)) for k in head))
-    if len(rows) > 1:
-        print(f"{rows[-1]['members']} members / 1 member wall time: {rows[-1]['wall_s'] / rows[0]['wall_s']:.2f}")
+    runs = [r for r in rows if r["replay"]]
+    if len(runs) > 1:
+        print(f"{runs[-1]['members']} members / {runs[0]['members']} member(s) wall time: "
+              f"{runs[-1]['wall_s'] / runs[0]['wall_s']:.2f}")
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps({"network": network, "duration_s": args.duration, "rows": rows}, indent=1))
     return 0
