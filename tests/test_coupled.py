@@ -244,11 +244,12 @@ def test_cli_store_figures_and_vtk(tmp_path):
     assert not (tmp_path / "x.zarr").exists()
 
 
-@pytest.mark.skipif(not LONG, reason="full NGVU units over 60 s (about 10 min of one core); run with NGVU_LONG=1 "
-                    "-k coupled_long")
+@pytest.mark.skipif(not LONG, reason="full NGVU units over 60 s (about 7 min with a warm compile cache); run with "
+                    "NGVU_LONG=1 -k coupled_long")
 def test_coupled_long_baseline_consistency():
     """Paper preset, no stimulus: every segment's time-mean radius over the first 60 s equals its network
-    radius within 2 % (the calibration of ngvu_torch.coupled), with the astrocytic fluctuations kept."""
+    radius within 2 % (the calibration of ngvu_torch.coupled), with the astrocytic fluctuations kept. Open: it
+    fails at stop 26 (12.4 % on one segment; brain99 with arterial inflow holds at 1.5 %, docs/coupled.md)."""
     ds = ngvu.simulate("coupled", duration_s=60.0, record=["radius"], options={"inflow": "fixed", "grid": 16},
                        compile=True)
     rel = ds.radius.isel(member=0).mean("time") / ds.segment_radius
