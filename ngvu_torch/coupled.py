@@ -37,9 +37,10 @@ as its time mean over W; the spontaneous astrocytic oscillations and the radius 
 cause are kept. The synapse is stepped only once: a run without stimulus replays the calibration's
 synapse over W (:class:`SynapseTape`: its outputs, the representative unit's records and traces, the
 recorded synapse variables; bitwise what stepping it again gives) and goes on from its state at W, so
-the calibration costs one vascular replay over W (with a stimulus, the synapse over W once more). ``seed`` starts from the authors' initial state (no calibration), as their
-pipeline does; ``units = "vascular"`` (the vascular block alone at its default astrocytic Ca, no
-synapse) is calibrated by its rest at the baseline inputs; ``"frozen"`` holds the network radii.
+the calibration costs one vascular replay over W (with a stimulus, the synapse over W once more).
+``seed`` starts from the authors' initial state (no calibration), as their pipeline does;
+``units = "vascular"`` (the vascular block alone at its default astrocytic Ca, no synapse) is
+calibrated by its rest at the baseline inputs; ``"frozen"`` holds the network radii.
 
 **Functional hyperemia.** ``stimulus`` (:func:`parse_stimulus`) targets the units of a region (a list
 of segments or a sphere) with a Glu (or GABA) pulse train or bursts; ``control = true`` runs the
@@ -420,18 +421,23 @@ class CoupledModel(DriverBase):
         cases = 2 if o["control"] else 1
         unit_req = self._unit_request(params, request, o, cases)
         eager, compiled, compile_s = self.unit.run_costs(params, unit_req)
-        if o["representative"]:
-            pieces = min(o["trace_s"], request.duration_s) * 1e3 / TRACE_DT_MS
-            batch = unit_req.members * unit_req.n_units
-            eager, compiled = eager + pieces * TRACE_PIECE_EAGER(batch), compiled + pieces * TRACE_PIECE_COMPILED(batch)
+
+        def trace(req, duration_s):  # the representative unit's trace pieces over the first duration_s
+            pieces = min(o["trace_s"], duration_s) * 1e3 / TRACE_DT_MS if o["representative"] else 0.0
+            batch = req.members * req.n_units
+            return pieces * TRACE_PIECE_EAGER(batch), pieces * TRACE_PIECE_COMPILED(batch)
+
+        t_eager, t_compiled = trace(unit_req, request.duration_s)
+        eager, compiled = eager + t_eager, compiled + t_compiled
         w = min(request.duration_s, o["calibration_s"]) if o["calibrate"] and params.preset == "paper" else 0.0
         if not w:
             return eager, compiled, compile_s
         calib = replace(self._unit_request(params, request, o, 1, stimulus=False), duration_s=w)
         c_eager, c_compiled = self.unit.vascular_costs(calib)
-        if not self._replays(o):
+        if not self._replays(o):  # the calibration's synapse and trace, stepped again by the run
             s_eager, s_compiled, _ = self.unit.synapse.run_costs(params, self.unit._synapse_request(calib))
-            c_eager, c_compiled = c_eager + s_eager, c_compiled + s_compiled
+            t_eager, t_compiled = trace(calib, w)
+            c_eager, c_compiled = c_eager + s_eager + t_eager, c_compiled + s_compiled + t_compiled
         return eager + c_eager, compiled + c_compiled, compile_s
 
     def _replays(self, o) -> bool:
@@ -548,7 +554,7 @@ class CoupledModel(DriverBase):
                              info=info, tape=tape)
         self._info = info
         if tape is not None:
-            state.trace, state.trace_t = tape.trace, list(tape.trace_t)
+            state.trace, state.trace_t = {k: list(v) for k, v in tape.trace.items()}, list(tape.trace_t)
         if units is not None:
             state.radius_um = self._unit_radius(state)
             self._set_flow(state, state.q0)
@@ -612,7 +618,7 @@ class CoupledModel(DriverBase):
         rep = self._rep_index(micro) if o["representative"] else None  # the trace pieces, as the run steps them
         record = [n for n in request.record if n in syn_mod.VARIABLES] if replay else []
         tape = synapse_drive(self.unit, vparams, self._unit_request(params, request, o, 1, stimulus=False), window,
-                             rep=rep, trace_s=o["trace_s"], record=record, progress=request.progress)
+                             rep=rep, trace_s=o["trace_s"], keep_rep=replay, record=record, progress=request.progress)
         state = self.unit.init(vparams, req)
         calibrate(state.vascular, tape, req.inputs["radius_um"].reshape(-1), cases, info)
         if not replay:
@@ -916,23 +922,26 @@ def traced_window(syn, s, rep: int, t_s: float, trace: dict, trace_t: list):
 
 
 def synapse_drive(unit: UnitModel, params, request, window_s: float, *, rep: int | None = None,
-                  trace_s: float = 0.0, record=(), progress: bool = False) -> SynapseTape:
+                  trace_s: float = 0.0, keep_rep: bool = True, record=(), progress: bool = False) -> SynapseTape:
     """The synapse of every unit of ``request`` alone over ``window_s`` as a :class:`SynapseTape`: with ``rep``
-    (the representative unit's index) also its synapse variables of :data:`UNIT_VARIABLES` and its fine traces
-    over the first ``trace_s`` (stepped in the trace pieces as a run steps them), and ``record`` (synapse
-    variables) of every unit."""
+    (the representative unit's index) also its fine traces over the first ``trace_s`` (stepped in the trace
+    pieces as a run steps them) and, with ``keep_rep``, its synapse variables of :data:`UNIT_VARIABLES` at every
+    window end; ``record`` (synapse variables) of every unit."""
     from tqdm.auto import tqdm
 
     syn = unit.synapse
     n_win = round(window_s / SLOW_DT_S)
     s = syn.init(params, unit._synapse_request(request))
     inputs = {k: torch.empty(n_win, s.batch, dtype=torch.float64) for k in ("ca_astro", "glu_cleft")}
-    rep_names = [n for n in UNIT_VARIABLES if n in syn_mod.VARIABLES] if rep is not None else []
+    rep_names = [n for n in UNIT_VARIABLES if n in syn_mod.VARIABLES] if rep is not None and keep_rep else []
     kept = {"rep": {n: [] for n in rep_names}, "record": {n: [] for n in record}}
+    names = list(dict.fromkeys(rep_names + list(record)))
     trace, trace_t = {}, []
 
     def keep(s):
-        obs = syn.observe(s, list(dict.fromkeys(rep_names + list(record))))
+        if not names:
+            return
+        obs = syn.observe(s, names)
         for n in rep_names:
             kept["rep"][n].append(obs[n][:, rep].clone())
         for n in record:

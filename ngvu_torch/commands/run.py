@@ -15,8 +15,8 @@ import numpy as np
 from ..backend import DTYPES, parse_device, parse_dtype
 from ..coupled import COUPLINGS, INFLOWS, OPTIONS, UNIT_KINDS, VARIABLES, parse_stimulus
 from ..errors import ConfigError, check_range
-from ..micro.driver import OPTIONS as MICRO_DEFAULTS
 from ..integrate import status as st
+from ..micro.driver import OPTIONS as MICRO_DEFAULTS
 from ..outputs import prepare_output, write_dataset
 from ..params.loader import parse_overrides
 from ..simulation import simulate
