@@ -68,10 +68,52 @@ def test_batched_krylov_solvers_match_scipy():
     x, info = cg(m_sym.__matmul__, lambda r: r / m_sym.diagonal()[..., None], b, w, rtol=1e-12)
     for k in range(2):
         assert np.allclose(x[k].numpy(), spla.spsolve(m_sym.scipy(k).tocsc(), b[k].numpy()), rtol=1e-8, atol=1e-8)
-    x, info = bicgstab(m_ns.__matmul__, lambda r: r / m_ns.diagonal()[..., None], b[:1], m_ns.diagonal().abs().rsqrt(),
-                       rtol=1e-12)
+    x, info = bicgstab(m_ns, Jacobi(m_ns.diagonal()), b[:1], m_ns.diagonal().abs().rsqrt(), rtol=1e-12)
     assert np.allclose(x[0].numpy(), spla.spsolve(m_ns.scipy(0).tocsc(), b[0].numpy()), rtol=1e-7, atol=1e-8)
     assert float(info.relative_residual.max()) < 1e-11
+
+
+class Jacobi:
+    """Diagonal preconditioner with the ``take`` of :class:`~ngvu_torch.micro.linalg.BlockJacobi`."""
+
+    def __init__(self, diag):
+        self.diag = diag
+
+    def take(self, members):
+        return Jacobi(self.diag[members])
+
+    def __call__(self, r):
+        return r / self.diag[..., None]
+
+
+def test_bicgstab_gathers_the_members_still_iterating_bitwise():
+    """Members that need more iterations are gathered into a narrower batch once they fit half of it: every
+    member's solution is bitwise its solve alone (no gathering), with per-member tolerances."""
+    rng = np.random.default_rng(1)
+    a = _tpfa(GRID, 1.0).tocoo()
+    n = GRID.n_cells
+    pattern = Pattern(np.concatenate([a.row, np.arange(n)]), np.concatenate([a.col, np.arange(n)]), n)
+    off = a.row != a.col
+    vals = []
+    for shift in (1e-1, 1e-2, 1e-3, 1e-4, 3e-2):  # weaker shifts: more iterations
+        v = np.concatenate([a.data, np.zeros(n)])
+        v[:len(a.data)][off] *= 1 + 0.3 * rng.uniform(-1, 1, off.sum())
+        v[len(a.data):] = -np.bincount(a.row[off], v[:len(a.data)][off], minlength=n) + shift
+        v[:len(a.data)][~off] = 0
+        vals.append(v)
+    m = BatchedMatrix(pattern, pattern.coalesce(torch.as_tensor(np.stack(vals))))
+    b = torch.as_tensor(rng.standard_normal((5, n, 1)))
+    w = m.diagonal().abs().rsqrt()
+    rtol = torch.tensor([[1e-12], [1e-6], [1e-12], [1e-10], [1e-3]], dtype=torch.float64)
+    x, info = bicgstab(m, Jacobi(m.diagonal()), b, w, rtol=rtol)
+    iters = []
+    for k in range(5):
+        one = torch.tensor([k])
+        xk, ik = bicgstab(m.take(one), Jacobi(m.diagonal()[one]), b[one], w[one], rtol=rtol[one])
+        assert torch.equal(x[k], xk[0]), k
+        assert float(ik.relative_residual) <= float(rtol[k])
+        iters.append(ik.iterations)
+    assert len(set(iters)) >= 4 and info.iterations == max(iters)  # gathering happened: counts differ
 
 
 def test_surface_weights_are_the_lateral_surfaces_on_exact_circles():

@@ -69,6 +69,10 @@ class BatchedMatrix:
     def diagonal(self) -> torch.Tensor:
         return self.values[:, self.pattern.diag.to(self.values.device)]
 
+    def take(self, members: torch.Tensor) -> "BatchedMatrix":
+        """The matrices of ``members`` (indices into the batch)."""
+        return BatchedMatrix(self.pattern, self.values[members])
+
     def __matmul__(self, x: torch.Tensor) -> torch.Tensor:
         """``[B, n, K] -> [B, n, K]``."""
         b, n, k = x.shape
@@ -129,6 +133,10 @@ class BlockJacobi:
     def build(cls, a: BatchedMatrix, n1: int, tissue: SeparableInverse, tissue_diag_extra: torch.Tensor):
         """``tissue_diag_extra`` [B, n_cells]: the tissue diagonal beyond the grid operator."""
         return cls(n1, member_inverse(a.dense_block(n1)), tissue, tissue_diag_extra.mean(dim=1))
+
+    def take(self, members: torch.Tensor) -> "BlockJacobi":
+        """The preconditioner of ``members`` (indices into the batch)."""
+        return BlockJacobi(self.n1, self.vessel_inverse[members], self.tissue, self.shift[members])
 
     def __call__(self, r: torch.Tensor) -> torch.Tensor:
         vessel = member_matmul(self.vessel_inverse, r[:, : self.n1])
@@ -205,12 +213,23 @@ def cg(matvec, precond, b: torch.Tensor, weight: torch.Tensor, rtol=1e-12, maxit
     return x, KrylovInfo(total, _wnorm(b - matvec(x), weight) / bn)
 
 
-def bicgstab(matvec, precond, b: torch.Tensor, weight: torch.Tensor, x0: torch.Tensor | None = None,
-             rtol: float = 1e-10, maxiter: int = 2000):
-    """Right-preconditioned BiCGSTAB on ``[B, n, K]`` right-hand sides (members that converged freeze)."""
+def bicgstab(a: "BatchedMatrix", precond: "BlockJacobi", b: torch.Tensor, weight: torch.Tensor,
+             x0: torch.Tensor | None = None, rtol: float | torch.Tensor = 1e-10, maxiter: int = 2000):
+    """Right-preconditioned BiCGSTAB on ``[B, n, K]`` right-hand sides; ``rtol`` a float or per member ``[B, 1]``.
+
+    A member freezes once all its columns have converged. Once the members still iterating fit half of the
+    batch, they are gathered into a narrower one (``a.take``, ``precond.take``), so that a batch pays for
+    its members' own iterations rather than for the slowest member's at every width. A member's arithmetic
+    does not depend on the batch it is in (member-exact algebra), so the result is the same as without
+    gathering, bit for bit."""
+    full_a, full_weight = a, weight
     x = torch.zeros_like(b) if x0 is None else x0.clone()
-    r = b - matvec(x)
-    bn = _wnorm(b, weight).clamp_min(torch.finfo(b.dtype).tiny)
+    r = b - a @ x
+    bn = full_bn = _wnorm(b, weight).clamp_min(torch.finfo(b.dtype).tiny)
+    rtol = torch.as_tensor(rtol, dtype=b.dtype, device=b.device)
+    rtol = rtol.expand(b.shape[0], 1) if rtol.dim() else rtol
+    out = x
+    rows = torch.arange(b.shape[0], device=b.device)  # members of the working batch in ``out``
     rhat = r.clone()
     rho = alpha = omega = torch.ones(b.shape[0], b.shape[2], dtype=b.dtype, device=b.device)
     v = p = torch.zeros_like(b)
@@ -220,25 +239,35 @@ def bicgstab(matvec, precond, b: torch.Tensor, weight: torch.Tensor, x0: torch.T
         return d.where(d.abs() > 0, torch.ones_like(d))
 
     for it in range(1, maxiter + 1):
-        active = (_wnorm(r, weight) / bn > rtol).to(b.dtype)
-        if not bool(active.any()):
+        active = _wnorm(r, weight) / bn > rtol
+        moving = active.any(dim=1)
+        n_moving = int(moving.sum())
+        if n_moving == 0:
             it -= 1
             break
+        if n_moving <= rows.numel() // 2:  # gather the members still iterating
+            out = out.index_copy(0, rows, x)
+            keep = torch.nonzero(moving)[:, 0]
+            rows, a, precond = rows[keep], a.take(keep), precond.take(keep)
+            x, r, rhat, v, p, rho, alpha, omega, bn, weight, active = (
+                t[keep] for t in (x, r, rhat, v, p, rho, alpha, omega, bn, weight, active))
+            rtol = rtol[keep] if rtol.dim() else rtol
         rho_new = (rhat * r).sum(dim=1)
         beta = (rho_new / safe(rho)) * (alpha / safe(omega))
         p = r + beta[:, None] * (p - omega[:, None] * v)
         ph = precond(p)
-        v = matvec(ph)
+        v = a @ ph
         alpha = rho_new / safe((rhat * v).sum(dim=1))
         s = r - alpha[:, None] * v
         sh = precond(s)
-        t = matvec(sh)
+        t = a @ sh
         omega = (t * s).sum(dim=1) / safe((t * t).sum(dim=1))
         step = alpha[:, None] * ph + omega[:, None] * sh
-        x = torch.where(active[:, None] > 0, x + step, x)  # a frozen member's step may be non-finite
-        r = torch.where(active[:, None] > 0, s - omega[:, None] * t, r)
+        x = torch.where(active[:, None], x + step, x)  # a frozen member's step may be non-finite
+        r = torch.where(active[:, None], s - omega[:, None] * t, r)
         rho = rho_new
-    return x, KrylovInfo(it, _wnorm(b - matvec(x), weight) / bn)
+    x = out.index_copy(0, rows, x)
+    return x, KrylovInfo(it, _wnorm(b - full_a @ x, full_weight) / full_bn)
 
 
 def direct_solve(a: sp.spmatrix, b: np.ndarray) -> np.ndarray:

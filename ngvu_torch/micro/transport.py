@@ -277,7 +277,7 @@ class OxygenTransport:
             if weight is None:
                 weight = jac.diagonal().abs().rsqrt()
             rhs = -torch.where(live[:, None], res, 0.0)[..., None]  # a stopped member: zero, no Krylov work
-            dc, info = bicgstab(jac.__matmul__, pre, rhs, weight, rtol=max(1e-3 * rtol, 1e-13))
+            dc, info = bicgstab(jac, pre, rhs, weight, rtol=max(1e-3 * rtol, 1e-13))
             krylov += info.iterations
             dc = dc[..., 0]
             merit = (res * weight).norm(dim=1)
