@@ -31,7 +31,7 @@ Presets (:data:`PRESETS`, parameters in ``params/oxygen_<preset>.toml`` and ``pa
 
 Implicit Euler (dt = 0.1 s default) and the steady problem are solved by Newton's method (with
 pseudo-transient continuation where haemoglobin binds); each Newton system by batched BiCGSTAB
-(:mod:`.linalg`). The scheme conserves O2 exactly: delivered = consumed + outflow + change of
+(:mod:`.linalg`) to an Eisenstat-Walker forcing tolerance (inexact Newton, :meth:`OxygenTransport._newton`). The scheme conserves O2 exactly: delivered = consumed + outflow + change of
 content up to the Newton tolerance (:meth:`OxygenTransport.budget`).
 """
 
@@ -53,6 +53,8 @@ from .linalg import BatchedMatrix, BlockJacobi, Pattern, SeparableInverse, bicgs
 PRESETS = ("paper", "seed", "secomb")
 PRESET_SUBMODELS = ("oxygen_paper", "oxygen_secomb")  # parameter files of the paper and secomb presets
 CM_TO_M = 1e-2
+ETA_MAX = 0.1  # largest relative Krylov residual of a Newton system (Eisenstat-Walker forcing)
+GAMMA = 0.9  # Eisenstat-Walker choice 2: eta_k = GAMMA (|F_k| / |F_(k-1)|)^2
 
 
 def resolve_preset(preset: str | None, hill: bool = False) -> str:
@@ -262,22 +264,33 @@ class OxygenTransport:
         return BatchedMatrix(self.pattern, jac), tdiag + ops.tissue_exchange
 
     def _newton(self, c, ops, step=None, rtol=1e-11, max_newton=60):
-        """Damped Newton: per member the step is halved until the weighted residual decreases;
-        pO2 is kept in [0, inlet value] (maximum principle of the continuous problem). A member stops (keeps
-        its iterate) once its relative change is below ``rtol``, so its result does not depend on how many
-        iterations the other members of the batch need (chunk invariance)."""
+        """Damped inexact Newton: per member the step is halved until the weighted residual decreases;
+        pO2 is kept in [0, inlet value] (maximum principle of the continuous problem).
+
+        Each Newton system is solved only as far as the next step needs (Eisenstat & Walker 1996, choice 2):
+        BiCGSTAB stops at the relative residual eta_k = GAMMA (|F_k| / |F_(k-1)|)^2, safeguarded by
+        GAMMA eta_(k-1)^2 where that exceeds 0.1, at most ETA_MAX and at least ``1e-3 rtol`` (and 1e-13); the
+        iteration stays quadratic while the early solves take a few Krylov steps instead of ~25. A member stops
+        (keeps its iterate) once its relative change d_k is below ``rtol``, or, after a full step, once the
+        error estimate of the iterate, theta / (1 - theta) d_k with the contraction theta = d_k / d_(k-1)
+        (Hairer & Wanner, Solving ODEs II, IV.8), is; this spares the last solve that would only confirm the
+        change. Every quantity is the member's own, so its result does not depend on how many iterations the
+        other members of the batch need (chunk invariance)."""
         krylov = 0
         lo, hi = 0.0, self.p.po2_inlet
         weight = None  # fixed for the whole solve so that the merit function is one function
         res = self.residual(c, ops, step)
         live = torch.ones(c.shape[0], dtype=torch.bool, device=c.device)
+        floor = max(1e-3 * rtol, 1e-13)
+        eta = torch.full((c.shape[0], 1), ETA_MAX, dtype=c.dtype, device=c.device)
+        last = torch.full((c.shape[0],), math.inf, dtype=c.dtype, device=c.device)  # d_(k-1)
         for it in range(1, max_newton + 1):
             jac, tdiag = self.jacobian(c, ops, step)
             pre = BlockJacobi.build(jac, self.n1, self.tissue_inverse, tdiag)
             if weight is None:
                 weight = jac.diagonal().abs().rsqrt()
             rhs = -torch.where(live[:, None], res, 0.0)[..., None]  # a stopped member: zero, no Krylov work
-            dc, info = bicgstab(jac, pre, rhs, weight, rtol=max(1e-3 * rtol, 1e-13))
+            dc, info = bicgstab(jac, pre, rhs, weight, rtol=eta.clamp_min(floor))
             krylov += info.iterations
             dc = dc[..., 0]
             merit = (res * weight).norm(dim=1)
@@ -285,15 +298,23 @@ class OxygenTransport:
             for _ in range(12):
                 trial = (c + lam[:, None] * dc).clamp(lo, hi)
                 r_new = self.residual(trial, ops, step)
-                worse = ((r_new * weight).norm(dim=1) > merit) & live
+                merit_new = (r_new * weight).norm(dim=1)
+                worse = (merit_new > merit) & live
                 if not bool(worse.any()):
                     break
                 lam = torch.where(worse, 0.5 * lam, lam)
             change = (trial - c).abs().amax(dim=1) / trial.abs().amax(dim=1).clamp_min(1e-300)
             c, res = torch.where(live[:, None], trial, c), torch.where(live[:, None], r_new, res)
-            live = live & ~(change < rtol)
+            theta = change / last
+            estimate = torch.where((lam == 1) & (theta < 1) & last.isfinite(), theta / (1 - theta) * change, math.inf)
+            live = live & ~((change < rtol) | (estimate < rtol))
             if not bool(live.any()):
                 return c, it, krylov
+            last = torch.where(lam == 1, change, math.inf)
+            ratio = (merit_new / merit.where(merit > 0, 1.0))[:, None]
+            safeguard = GAMMA * eta**2
+            eta = torch.where(safeguard > 0.1, torch.maximum(GAMMA * ratio**2, safeguard), GAMMA * ratio**2)
+            eta = eta.clamp_max(ETA_MAX)
         raise RuntimeError(f"oxygen Newton solve did not converge in {max_newton} iterations")
 
     def time_terms(self, c, ops: "_Operators", dt: float) -> "_Step":
