@@ -31,8 +31,9 @@ Presets (:data:`PRESETS`, parameters in ``params/oxygen_<preset>.toml`` and ``pa
 
 Implicit Euler (dt = 0.1 s default) and the steady problem are solved by Newton's method (with
 pseudo-transient continuation where haemoglobin binds); each Newton system by batched BiCGSTAB
-(:mod:`.linalg`) to an Eisenstat-Walker forcing tolerance (inexact Newton, :meth:`OxygenTransport._newton`). The scheme conserves O2 exactly: delivered = consumed + outflow + change of
-content up to the Newton tolerance (:meth:`OxygenTransport.budget`).
+(:mod:`.linalg`) to an Eisenstat-Walker forcing tolerance (inexact Newton, :meth:`OxygenTransport._newton`).
+The scheme conserves O2 exactly: delivered = consumed + outflow + change of content up to the Newton
+tolerance (:meth:`OxygenTransport.budget`).
 """
 
 from __future__ import annotations
