@@ -13,7 +13,8 @@ replayed (``CoupledModel.replay = False``: the run steps the synapse again over 
 It implies ``--warm-up``: a run of one beat per member count first, so that no row pays the process's
 one-time tracing of the compiled steps (its time is printed).
 
-Accuracy beside the speed: every segment's time-mean radius / network radius (baseline calibration).
+Accuracy beside the speed: every segment's time-mean radius / network radius (baseline calibration), from
+``radius_mean`` (every 50-ms window), and the mean of the 1-s ``radius`` records beside it.
 """
 
 from __future__ import annotations
@@ -68,15 +69,18 @@ def main(argv=None) -> int:
             write_dataset(ds, Path(d) / "run.zarr")
         io = elapsed(t1, "write")
         timing = json.loads(ds.attrs["coupled"]).get("timing_s", {})
-        rel = (ds.radius.mean("time") / ds.segment_radius).values
+        rel = (ds.radius_mean.mean("time") / ds.segment_radius).values  # the time mean over every 50-ms window
+        sampled = (ds.radius.mean("time") / ds.segment_radius).values  # the mean of the 1-s records
         unit_s = m * ds.sizes["segment"] * args.duration
         rows.append({"members": m, "replay": replay, "wall_s": wall, "io_s": io, **{f"{k}_s": checked(v, k) for k, v in timing.items()
                                                                    if v > 0},
                      "unit_s_per_wall_s": unit_s / wall, "x_authors_0d": unit_s * AUTHORS_S_PER_UNIT_S / wall,
                      "mean_radius_rel_err_max": float(np.abs(rel - 1).max()),
+                     "sampled_radius_rel_err_max": float(np.abs(sampled - 1).max()),
                      "status": [int(s) for s in ds.status.values]})
     keys = sorted({k for r in rows for k in r if k.endswith("_s") and k not in ("wall_s", "unit_s_per_wall_s")})
-    head = ["members", "replay", "wall_s", *keys, "unit_s_per_wall_s", "x_authors_0d", "mean_radius_rel_err_max"]
+    head = ["members", "replay", "wall_s", *keys, "unit_s_per_wall_s", "x_authors_0d", "mean_radius_rel_err_max",
+            "sampled_radius_rel_err_max"]
     print(f"coupled model, network {network}, {args.duration:g} s, paper preset, two-way, compiled units")
     print(" | ".join(head))
     for r in rows:

@@ -33,11 +33,15 @@ outputs (the astrocyte's own Ca trajectory, not only its mean: a rest at a mean 
 can be unstable, vasomotion) and scales R0_pas and the initial radius by R_seg / mean(R). With h = h_over_R R (``wall.constant_area = 0``) and no radius-dependent
 shear term (``nitric_oxide.wss_radius_factor = 0``, set by this model in two-way) the wall equations
 are homogeneous of degree one in (R, R0_pas), so the scaled replay has exactly the segment radius
-as its time mean over W; the spontaneous astrocytic oscillations and the radius fluctuations they
-cause are kept. The synapse is stepped only once: a run without stimulus replays the calibration's
+as its time mean over W at the baseline inputs; (d) in two-way coupling repeats (c) ``calibration_feedback``
+times (default 2) with the inputs of the flow at the replay's own radii every coupling interval, as the run
+feeds them (:class:`FlowFeedback`; each such update at most a factor FEEDBACK_STEP), since the run's mean inputs
+differ from the baseline ones where the radii swing. The spontaneous astrocytic oscillations and the radius
+fluctuations they cause are kept. The synapse is stepped only once: a run without stimulus replays the calibration's
 synapse over W (:class:`SynapseTape`: its outputs, the representative unit's records and traces, the
 recorded synapse variables; bitwise what stepping it again gives) and goes on from its state at W, so
-the calibration costs one vascular replay over W (with a stimulus, the synapse over W once more).
+the calibration costs 1 + ``calibration_feedback`` vascular replays over W (with a stimulus, the synapse over W
+once more).
 ``seed`` starts from the authors' initial state (no calibration), as their pipeline does;
 ``units = "vascular"`` (the vascular block alone at its default astrocytic Ca, no synapse) is
 calibrated by its rest at the baseline inputs; ``"frozen"`` holds the network radii.
@@ -63,7 +67,7 @@ import numpy as np
 import torch
 
 from .arterial import pica
-from .cell import synapse as syn_mod
+from .cell import synapse as syn_mod, vascular as vas_mod
 from .cell.unit import SLOW_DT_MS, SLOW_DT_S, SUBMODELS as UNIT_SUBMODELS, VARIABLES as UNIT_VARIABLES, UnitModel
 from .compile_cache import StepCost, pays
 from .errors import ConfigError
@@ -75,6 +79,8 @@ from .units import PA_TO_MMHG
 
 NETWORK_VARIABLES = {
     "radius": Observable("um", "segment radius"),
+    "radius_mean": Observable("um", "segment radius, time mean over the record interval ending at t (the units' "
+                              "50-ms windows)"),
     "flow": Observable("cm^3/s", "segment flow (from node0 to node1)"),
     "wss": Observable("Pa", "wall shear stress 4 mu |Q| / (pi R^3)"),
     "p_transmural": Observable("Pa", "segment mean vessel pressure minus wall-averaged tissue pressure"),
@@ -104,11 +110,13 @@ TRACE_DT_MS = 0.1  # fine synapse traces of the representative unit
 TRACE_PIECE_EAGER = StepCost(fixed=11.2e-3, per_column=1.2e-5)  # 12.0 ms at 64 columns
 TRACE_PIECE_COMPILED = StepCost(fixed=0.6e-3, per_column=1.5e-6)  # 0.7 ms at 64 columns
 CASES = ("stimulus", "control")
+FEEDBACK_STEP = 1.25  # the largest change of a unit's R0_pas by one calibration replay with the flow fed back
 COUPLINGS = ("two-way", "one-way")
 UNIT_KINDS = ("full", "vascular", "frozen")
 INFLOWS = ("arterial", "fixed")
 OPTIONS = {"network": "synthetic:0", "coupling": "two-way", "coupling_dt_s": None, "pulsatile": False, "substeps": 10,
-           "units": "full", "inflow": "arterial", "calibrate": True, "calibration_s": 60.0, "stimulus": None,
+           "units": "full", "inflow": "arterial", "calibrate": True, "calibration_s": 60.0, "calibration_feedback": 2,
+           "stimulus": None,
            "control": False, "trace_s": 1.0, "representative": True, "vtk_dir": None, "vtk_every_s": 1.0,
            "vtk_overwrite": False}
 MICRO_OPTIONS = tuple(micro_driver.OPTIONS)  # passed on to the capillary driver (grid, oxygen step, ...)
@@ -261,6 +269,8 @@ class CoupledState:
     trace: dict = field(default_factory=dict)
     trace_t: list = field(default_factory=list)
     q0_sum: torch.Tensor | None = None  # interval sum of the sub-step inflows (for the q0 record)
+    radius_sum: torch.Tensor | None = None  # sum of the units' radii at the 50-ms window ends of the record interval
+    radius_windows: int = 0
     vtk: object = None
     vtk_next_s: float = 0.0
     info: dict = field(default_factory=dict)  # calibration and arterial facts for the dataset attributes
@@ -272,10 +282,11 @@ class CoupledModel(DriverBase):
     :func:`ngvu_torch.data.resolve_network`, used when the request has none), ``coupling`` (two-way |
     one-way), ``coupling_dt_s`` (default the heart period), ``pulsatile``, ``substeps`` (K),
     ``units`` (full | vascular | frozen), ``inflow`` (arterial | fixed: ``micro.q0``), ``calibrate``,
-    ``calibration_s``, ``stimulus``, ``control``, ``trace_s`` (fine traces of the representative unit
-    over the first seconds, 0: none), ``representative`` (keep the representative unit's variables),
-    ``vtk_dir``/``vtk_every_s``/``vtk_overwrite`` (ParaView output of member 0), the capillary options
-    (``grid``, ``oxygen_dt_s``, ...) and the synapse options (``noise``, ``events``, ...)."""
+    ``calibration_s``, ``calibration_feedback`` (replays with the flow fed back, integer >= 0), ``stimulus``,
+    ``control``, ``trace_s`` (fine traces of the representative unit over the first seconds, 0: none),
+    ``representative`` (keep the representative unit's variables), ``vtk_dir``/``vtk_every_s``/``vtk_overwrite``
+    (ParaView output of member 0), the capillary options (``grid``, ``oxygen_dt_s``, ...) and the synapse options
+    (``noise``, ``events``, ...)."""
 
     name = "coupled"
     axis = "segment"
@@ -319,6 +330,10 @@ class CoupledModel(DriverBase):
         k = o["substeps"]
         if not (isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1):
             raise ConfigError(f"options: substeps = {k!r}; allowed: an integer >= 1")
+        fb = o["calibration_feedback"]
+        if not (isinstance(fb, (int, np.integer)) and not isinstance(fb, bool) and fb >= 0):
+            raise ConfigError(f"options: calibration_feedback = {fb!r}; allowed: an integer >= 0 (replays with the "
+                              "flow fed back)")
         if not isinstance(o["network"], str):
             raise ConfigError(f"options: network = {o['network']!r}; allowed: brain99, synthetic:SEED or a path")
         stim = parse_stimulus(o["stimulus"])
@@ -326,7 +341,7 @@ class CoupledModel(DriverBase):
             raise ConfigError("options: control = true needs a stimulus (the control is the run without it)")
         if o["vtk_dir"] is not None and not isinstance(o["vtk_dir"], str):
             raise ConfigError(f"options: vtk_dir = {o['vtk_dir']!r}; allowed: a directory path")
-        out = {**o, "substeps": int(k), "stimulus": stim}
+        out = {**o, "substeps": int(k), "calibration_feedback": int(fb), "stimulus": stim}
         out |= self.micro.parse_options(micro) | {"oxygen_preset": micro.get("oxygen_preset")}  # None: the run's preset
         if o["units"] == "full":
             out |= self.unit.parse_options(rest)
@@ -416,8 +431,9 @@ class CoupledModel(DriverBase):
     def run_costs(self, params, request):
         """Expected seconds ``(eager, compiled, compile)`` with full units: the units of every case
         (:meth:`UnitModel.run_costs`), the representative unit's trace pieces (:data:`TRACE_PIECE_EAGER`,
-        :data:`TRACE_PIECE_COMPILED`) and the calibration, one vascular replay of W plus, with a stimulus, the
-        synapse over W once more (without, the run replays the calibration's synapse); None for vascular or
+        :data:`TRACE_PIECE_COMPILED`) and the calibration: the vascular replays of W (one, and in two-way coupling
+        ``calibration_feedback`` more with the flow fed back, whose flow solves are not counted) plus, with a
+        stimulus, the synapse over W once more (without, the run replays the calibration's synapse); None for vascular or
         frozen units (the flow and oxygen solves have no cost model, so such runs stay in one process by
         default)."""
         o = self.parse_options(request.options)
@@ -438,6 +454,8 @@ class CoupledModel(DriverBase):
             return eager, compiled, compile_s
         calib = replace(self._unit_request(params, request, o, 1, stimulus=False), duration_s=w)
         c_eager, c_compiled = self.unit.vascular_costs(calib)
+        replays = 1 + (o["calibration_feedback"] if o["coupling"] == "two-way" else 0)
+        c_eager, c_compiled = replays * c_eager, replays * c_compiled
         if not self._replays(o):  # the calibration's synapse and trace, stepped again by the run
             s_eager, s_compiled, _ = self.unit.synapse.run_costs(params, self.unit._synapse_request(calib))
             t_eager, t_compiled = trace(calib, w)
@@ -657,7 +675,11 @@ class CoupledModel(DriverBase):
         # without stimulus replays the tape's synapse path (with the representative unit's records) instead of
         # stepping it again
         state = self.unit.init(vparams, req)
-        calibrate(state.vascular, tape, req.inputs["radius_um"].reshape(-1), cases, info)
+        feedback = None
+        if o["coupling"] == "two-way" and o["calibration_feedback"]:
+            feedback = FlowFeedback(micro.flow, micro.q0, round(self.grain_ms(params, request) / SLOW_DT_MS),
+                                    o["calibration_feedback"])
+        calibrate(state.vascular, tape, req.inputs["radius_um"].reshape(-1), cases, info, feedback)
         if not self._replays(o):
             return state, None
         state.synapse = tape.state
@@ -672,6 +694,7 @@ class CoupledModel(DriverBase):
         if k < 1 or abs(k * state.dt_s - duration_s) > 1e-9 * max(1.0, duration_s):
             raise ConfigError(f"duration_s = {duration_s!r}: allowed: a multiple of the coupling interval {state.dt_s:g} s")
         state.q0_sum = torch.zeros_like(state.q0)
+        state.radius_sum, state.radius_windows = torch.zeros_like(state.radius_um), 0
         for _ in range(k):
             self._interval(state, o)
         state.q0_sum /= k
@@ -708,6 +731,7 @@ class CoupledModel(DriverBase):
             self.unit._hold(units, shaped)
             for _ in range(round(duration_s / SLOW_DT_S)):
                 UnitModel.vascular_window(units, {})
+                self._add_window_radius(state, units)
             return
         self.unit._hold(units.vascular, shaped)
         rep = self._rep_index(state.micro.flow.net, state.micro.flow.bc) if o["representative"] else None
@@ -719,10 +743,17 @@ class CoupledModel(DriverBase):
             else:
                 u = self._synapse_window(state, rep, rep is not None and state.t_s < o["trace_s"] - 1e-9)
             UnitModel.vascular_window(v, u)
+            self._add_window_radius(state, v)
             state.t_s += SLOW_DT_S
             if rep is not None:
                 self._record_rep(state, rep)
         state.t_s -= duration_s  # the interval loop counts the time
+
+    @staticmethod
+    def _add_window_radius(state, v) -> None:
+        """Add the units' radii at a window end to the record interval's sum (``radius_mean``)."""
+        state.radius_sum += v.y[vas_mod.SCHEMA.idx["radius"]].reshape(state.radius_sum.shape)
+        state.radius_windows += 1
 
     def _synapse_window(self, state, rep, tracing: bool):
         """One exchange window of the synapse (:func:`traced_window` in the trace period)."""
@@ -808,6 +839,8 @@ class CoupledModel(DriverBase):
         got = self.micro.observe(micro, [base[n] for n in names if n in base])
         get = {
             "radius": lambda: state.radius_um,  # the units' radii (bitwise; the flow holds the last valid ones)
+            "radius_mean": lambda: (state.radius_sum / state.radius_windows if state.radius_windows
+                                    else state.radius_um),  # frozen units: the held radii
             "p_transmural": lambda: got["transmural_pressure"] / PA_TO_MMHG,
             "pressure_vessel": lambda: micro.sol.p_vessel * PA_TO_MMHG,
             "po2_tissue_slice": lambda: plane(micro.c[:, n1:] * PA_TO_MMHG),
@@ -1014,31 +1047,72 @@ def synapse_drive(unit: UnitModel, params, request, window_s: float, *, rep: int
     return SynapseTape(inputs, stacked["rep"], stacked["record"], trace, trace_t, s, s.code[: s.batch].cpu())
 
 
-def calibrate(v, tape: SynapseTape, target_um: torch.Tensor, cases: int, info: dict) -> None:
+@dataclass
+class FlowFeedback:
+    """The flow fed back in the calibration's replays: every ``windows`` 50-ms windows (the coupling interval) the
+    units' inputs come from the flow at the replay's own radii and the inflow ``q0`` ([B] m^3/s, None: micro.q0),
+    as in the run. ``replays``: how many such replays follow the one at the baseline inputs."""
+
+    flow: object  # micro.flow.CoupledFlow
+    q0: torch.Tensor | None
+    windows: int
+    replays: int
+
+    def inputs(self, radius_um: torch.Tensor, last: torch.Tensor) -> tuple[dict, torch.Tensor]:
+        """Network inputs ``[B * n]`` at the radii ``radius_um`` ``[B * n]`` (a member with a radius outside the Pries
+        law's range keeps ``last``, its last valid radii ``[B, n]`` in m, as the run does) and the radii used."""
+        r = radius_um.to(dtype=last.dtype, device=last.device).reshape(last.shape) * 1e-6
+        ok = (torch.isfinite(r) & (r > micro_driver.MIN_RADIUS_UM * 1e-6)).all(dim=1, keepdim=True)
+        r = torch.where(ok, r, last)
+        sol = self.flow.solve(r, q0=self.q0)
+        return {"p_transmural": sol.transmural.reshape(-1), "wss": sol.wall_shear_stress.reshape(-1)}, r
+
+
+def calibrate(v, tape: SynapseTape, target_um: torch.Tensor, cases: int, info: dict,
+              feedback: FlowFeedback | None = None) -> None:
     """Scale the calibrated rest of the vascular state ``v`` (``cases`` copies of the batch of ``tape``) so that
     the time-mean radius of a replay with the synapse outputs of ``tape`` equals ``target_um`` (module
-    docstring): R0_pas and the initial radius times R_seg / mean(R), exact for the degree-one homogeneous wall."""
-    from .cell import vascular as vas_mod
-
+    docstring): R0_pas and the initial radius times R_seg / mean(R), exact for the degree-one homogeneous wall
+    at the inputs held in ``v`` (the baseline). With ``feedback`` the scaling is repeated ``feedback.replays``
+    times on replays whose inputs come from the flow at their own radii (:class:`FlowFeedback`), since the run
+    feeds its flow back; each of these updates is limited to a factor in [1 / FEEDBACK_STEP, FEEDBACK_STEP]."""
     dev, dtype = v.y.device, v.y.dtype
     drive = tape.inputs
     n_win = drive["ca_astro"].shape[0]
     tile = lambda x: x.repeat(cases).to(device=dev, dtype=dtype)  # noqa: E731  (the control shares the calibration)
-    i_r = vas_mod.SCHEMA.idx["radius"]
-    y, code = v.y.clone(), st.merge(v.code.clone(), tape.code.repeat(cases).to(dev))
-    r_sum = torch.zeros(y.shape[1], dtype=torch.float64, device=dev)
-    for k in range(n_win):
-        u = {"ca_astro": tile(drive["ca_astro"][k]), "glu_cleft": tile(drive["glu_cleft"][k])}
-        y, code = v.vas.advance(y, v.p, u | v.net_inputs, SLOW_DT_S, code)
-        r_sum += y[i_r].double()
-    factor = (target_um.to(dev).double() / (r_sum / n_win)).to(dtype)
-    v.y = v.y.clone()
-    v.y[i_r] *= factor
-    v.y[vas_mod.SCHEMA.idx["r0_pas"]] *= factor
+    i_r, i_r0 = vas_mod.SCHEMA.idx["radius"], vas_mod.SCHEMA.idx["r0_pas"]
+    target = target_um.to(dev).double()
+    total = torch.ones_like(target)
+    deviation = []  # largest |mean(R) / R_seg - 1| of each replay
+    code = st.merge(v.code.clone(), tape.code.repeat(cases).to(dev))
+    for j in range(1 + (feedback.replays if feedback is not None else 0)):
+        y = v.y.clone()
+        net, last = v.net_inputs, None
+        if j:
+            last = target.reshape(-1, feedback.flow.net.n_segments).to(feedback.flow.dtype) * 1e-6
+        r_sum = torch.zeros(y.shape[1], dtype=torch.float64, device=dev)
+        for k in range(n_win):
+            if j and k % feedback.windows == 0:
+                net, last = feedback.inputs(y[i_r], last)
+                net = {n: x.to(device=dev, dtype=dtype) for n, x in net.items()}
+            u = {"ca_astro": tile(drive["ca_astro"][k]), "glu_cleft": tile(drive["glu_cleft"][k])}
+            y, replay_code = v.vas.advance(y, v.p, u | net, SLOW_DT_S, replay_code if k else code)
+            r_sum += y[i_r].double()
+        code = st.merge(code, replay_code)
+        ratio = target / (r_sum / n_win)
+        deviation.append(float((1 / ratio - 1).abs().max()))
+        factor = ratio if not j else ratio.clamp(1 / FEEDBACK_STEP, FEEDBACK_STEP)
+        total = total * factor
+        v.y = v.y.clone()
+        v.y[i_r] *= factor.to(dtype)
+        v.y[i_r0] *= factor.to(dtype)
     v.code = st.merge(v.code, code)
     mean_ca = drive["ca_astro"].mean(dim=0)
+    fed = f", then {feedback.replays} with the flow fed back" if feedback is not None else ""
     info["calibration"] = (f"time-mean radius over the first {n_win * SLOW_DT_S:g} s = segment radius: rest at the "
-                           "baseline inputs and the astrocyte's time-mean Ca, then R0_pas scaled by one vascular replay")
+                           f"baseline inputs and the astrocyte's time-mean Ca, then R0_pas scaled by one vascular "
+                           f"replay{fed}")
     info["calibration_window_s"] = n_win * SLOW_DT_S
-    info["calibration_factor_range"] = [float(factor.min()), float(factor.max())]
+    info["calibration_factor_range"] = [float(total.min()), float(total.max())]
+    info["calibration_replay_deviation"] = deviation
     info["calibration_mean_ca_astro_uM"] = [float(mean_ca.min()), float(mean_ca.max())]

@@ -182,6 +182,41 @@ def test_the_replayed_synapse_is_bitwise_the_stepped_one(net, monkeypatch):
     assert float(a.ca_astro.std("time").max()) > 0  # the synapse moves
 
 
+def test_radius_mean_is_the_time_mean_of_the_window_radii(net):
+    """``radius_mean`` is each segment's radius averaged over the 50-ms windows of the record interval: at the
+    representative segment it equals the mean of the representative unit's 50-ms records (``unit_radius``) in
+    that interval. Its mean over the calibration window is the segment radius (the calibration averages the same
+    window ends), up to the two-way feedback that the replay at the baseline inputs does not see."""
+    ds = ngvu.simulate("coupled", preset="paper", network=net, duration_s=0.2, compile=False, record=["radius_mean"],
+                       options=FAST | {"coupling_dt_s": 0.1, "oxygen_dt_s": 0.05, "trace_s": 0.0})
+    rep = int(ds.representative_segment)
+    ut, ur = ds.unit_time.values, ds.unit_radius.isel(member=0).values
+    for k, t in enumerate(ds.time.values):
+        window = (ut > t - 0.1 + 1e-9) & (ut <= t + 1e-9)
+        assert window.sum() == 2
+        assert float(ds.radius_mean.isel(member=0, segment=rep, time=k)) == pytest.approx(ur[window].mean(), rel=1e-13)
+    rel = ds.radius_mean.isel(member=0).mean("time") / ds.segment_radius - 1
+    assert float(abs(rel).max()) < 1e-5
+    assert ds.radius_mean.attrs["units"] == "um"
+
+
+def test_calibration_replays_with_the_flow_fed_back_converge_to_the_run(net):
+    """The calibration's replays with the flow fed back (calibration_feedback) step the vascular block as the
+    run does: a run calibrated without them is off its segment radii by exactly the deviation of the first such
+    replay, and two of them bring the run's time-mean radius ten times closer to the segment radii."""
+    runs = {}
+    for fb in (0, 2):
+        ds = ngvu.simulate("coupled", preset="paper", network=net, duration_s=0.4, compile=False,
+                           record=["radius_mean"], options=FAST | {"coupling_dt_s": 0.1, "oxygen_dt_s": 0.05,
+                                                                   "trace_s": 0.0, "calibration_feedback": fb})
+        rel = ds.radius_mean.isel(member=0).mean("time") / ds.segment_radius - 1
+        runs[fb] = float(abs(rel).max()), json.loads(ds.attrs["coupled"])["calibration_replay_deviation"]
+    (err0, dev0), (err2, dev2) = runs[0], runs[2]
+    assert len(dev0) == 1 and len(dev2) == 3 and dev2[0] == dev0[0]
+    assert err0 == pytest.approx(dev2[1], rel=1e-3)  # the replay with the flow fed back is the run's path
+    assert err2 < 0.1 * err0 and dev2[2] < dev2[1]
+
+
 def test_only_the_representative_columns_step_in_trace_pieces(net):
     """The fine trace steps the representative unit's columns (one per member) in 0.1-ms pieces on a batch of
     their own (coupled.traced_window); every other column steps the 50-ms window as without a trace, bitwise,
@@ -251,8 +286,8 @@ def test_cli_store_figures_and_vtk(tmp_path):
                "--out", str(out), "--plot", "--vtk", str(tmp_path / "vtk"), "--no-progress"])
     assert rc == 0
     ds = xr.open_zarr(out)
-    for name in ("radius", "flow", "wss", "p_transmural", "po2_vessel", "pressure_vessel", "po2_tissue_slice",
-                 "pressure_tissue_slice", "velocity_tissue_slice", "q0", "po2_tissue_mean", "status"):
+    for name in ("radius", "radius_mean", "flow", "wss", "p_transmural", "po2_vessel", "pressure_vessel",
+                 "po2_tissue_slice", "pressure_tissue_slice", "velocity_tissue_slice", "q0", "po2_tissue_mean", "status"):
         assert "units" in ds[name].attrs, name
     assert ds.radius.dims == ("member", "segment", "time")
     assert ds.pressure_vessel.dims == ("member", "node", "time")
@@ -270,18 +305,23 @@ def test_cli_store_figures_and_vtk(tmp_path):
     assert not (tmp_path / "x.zarr").exists()
 
 
-@pytest.mark.skipif(not LONG, reason="full NGVU units over 60 s (about 7 min with a warm compile cache); run with "
-                    "NGVU_LONG=1 -k coupled_long")
+@pytest.mark.skipif(not LONG, reason="full NGVU units over 60 s (about 7 min with a warm compile cache, three "
+                    "calibration replays); run with NGVU_LONG=1 -k coupled_long")
 def test_coupled_long_baseline_consistency():
     """Paper preset, no stimulus: every segment's time-mean radius over the first 60 s equals its network
-    radius within 2 % (the calibration of ngvu_torch.coupled), with the astrocytic fluctuations kept. Open: it
-    fails at stop 26 (12.4 % on one segment; brain99 with arterial inflow holds at 1.5 %, docs/coupled.md)."""
-    ds = ngvu.simulate("coupled", duration_s=60.0, record=["radius"], options={"inflow": "fixed", "grid": 16},
-                       compile=True)
-    rel = ds.radius.isel(member=0).mean("time") / ds.segment_radius
+    radius within 2 % (the calibration of ngvu_torch.coupled), with the astrocytic fluctuations kept. The time
+    mean is that of every 50-ms window (``radius_mean``), the samples the calibration averages. Measured on
+    2026-12-22: 0.27 % with the default two calibration replays with the flow fed back (0.32 % from the sixty 1-s
+    samples of ``radius``); 3.6 % without them, where the radii swing by 5-14 % (SD over the mean) and the mean
+    flows exceed the baseline flows by 10-33 % (docs/coupled.md)."""
+    ds = ngvu.simulate("coupled", duration_s=60.0, record=["radius", "radius_mean"],
+                       options={"inflow": "fixed", "grid": 16}, compile=True)
+    rel = ds.radius_mean.isel(member=0).mean("time") / ds.segment_radius
+    sampled = ds.radius.isel(member=0).mean("time") / ds.segment_radius
+    print(f"largest |time-mean radius / segment radius - 1|: {float(abs(rel - 1).max()):.4f} (the 1-s samples: "
+          f"{float(abs(sampled - 1).max()):.4f})")
     assert float(abs(rel - 1).max()) < 0.02
     assert float(ds.unit_radius.std()) > 0.01 * float(ds.unit_radius.mean())  # the fluctuations are kept
-
 
 
 @pytest.mark.skipif(not LONG, reason="full NGVU units, three runs of 20 s (22 min in all on the 2-core CPU, a cold "

@@ -60,6 +60,9 @@ def add_arguments(p) -> None:
                    "then rest at their segment radius at the baseline inputs and a fixed astrocytic Ca)")
     p.add_argument("--calibration", type=float, default=OPTIONS["calibration_s"], metavar="S",
                    help="calibration window in s (default: min(duration, 60))")
+    p.add_argument("--calibration-feedback", type=int, default=OPTIONS["calibration_feedback"], metavar="N",
+                   help="two-way: calibration replays with the flow fed back after the one at the baseline inputs "
+                   f"(default {OPTIONS['calibration_feedback']}; 0: none; docs/coupled.md)")
     p.add_argument("--grid", type=int, default=32, help="tissue cells per side (default 32)")
     p.add_argument("--oxygen-dt", type=float, metavar="S", help="implicit-Euler oxygen step in s (default "
                    f"{MICRO_DEFAULTS['oxygen_dt_s']:g}; the coupling interval must be a multiple; docs/micro.md)")
@@ -86,7 +89,8 @@ def options(args) -> dict:
     """The coupled model's options from the command line."""
     opts = {"network": args.network, "coupling": args.coupling, "pulsatile": args.pulsatile, "substeps": args.substeps,
             "units": args.units, "inflow": args.inflow, "calibrate": not args.no_calibrate,
-            "calibration_s": args.calibration, "grid": args.grid, "control": args.control,
+            "calibration_s": args.calibration, "calibration_feedback": args.calibration_feedback, "grid": args.grid,
+            "control": args.control,
             "stimulus": parse_stimulus(args.stimulus)} | stepping_options(args)
     if args.oxygen_preset is not None:
         opts["oxygen_preset"] = args.oxygen_preset
@@ -137,8 +141,9 @@ def summary_line(out, ds, args) -> str:
     first = {"case": "stimulus"} if "case" in ds.dims else {}
     parts = [f"wrote {out}: {ds.sizes['member']} member(s) x {ds.sizes['segment']} segments, {args.duration:g} s, "
              f"preset {args.preset}, {args.coupling}"]
-    if "radius" in ds:
-        rel = (ds.radius.sel(first) / ds.segment_radius).mean(("segment", "time")).values
+    radius = ds.radius_mean if "radius_mean" in ds else ds.radius if "radius" in ds else None
+    if radius is not None:  # radius_mean: the time mean over every 50-ms window; radius: the records
+        rel = (radius.sel(first) / ds.segment_radius).mean(("segment", "time")).values
         parts.append(f"time-mean radius / segment radius {np.nanmean(rel):.4f}")
     if "q0" in ds:
         parts.append(f"Q0 {float(ds.q0.sel(first).mean()):.4g} cm^3/s")
