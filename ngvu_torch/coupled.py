@@ -671,9 +671,9 @@ class CoupledModel(DriverBase):
             info["calibration"] = ("rest at the baseline inputs and smc_ec.ca_astro_rest" if params.preset == "paper"
                                    else "none (the authors' initial state)")
             return self.unit.init(vparams, req), None
-        # one vascular replay of the astrocyte's own Ca trajectory from the rest at the baseline inputs; a run
-        # without stimulus replays the tape's synapse path (with the representative unit's records) instead of
-        # stepping it again
+        # vascular replays of the astrocyte's own Ca trajectory from the rest at the baseline inputs (in two-way
+        # coupling then with the flow fed back); a run without stimulus replays the tape's synapse path (with the
+        # representative unit's records) instead of stepping it again
         state = self.unit.init(vparams, req)
         feedback = None
         if o["coupling"] == "two-way" and o["calibration_feedback"]:
