@@ -1051,7 +1051,8 @@ def synapse_drive(unit: UnitModel, params, request, window_s: float, *, rep: int
 class FlowFeedback:
     """The flow fed back in the calibration's replays: every ``windows`` 50-ms windows (the coupling interval) the
     units' inputs come from the flow at the replay's own radii and the inflow ``q0`` ([B] m^3/s, None: micro.q0),
-    as in the run. ``replays``: how many such replays follow the one at the baseline inputs."""
+    as in the run (with ``pulsatile``, at the beat's mean inflow rather than its sub-step inflows). ``replays``: how
+    many such replays follow the one at the baseline inputs."""
 
     flow: object  # micro.flow.CoupledFlow
     q0: torch.Tensor | None
