@@ -677,7 +677,7 @@ class CoupledModel(DriverBase):
         state = self.unit.init(vparams, req)
         feedback = None
         if o["coupling"] == "two-way" and o["calibration_feedback"]:
-            feedback = FlowFeedback(micro.flow, micro.q0, round(self.grain_ms(params, request) / SLOW_DT_MS),
+            feedback = FlowFeedback(self.micro, micro, round(self.grain_ms(params, request) / SLOW_DT_MS),
                                     o["calibration_feedback"])
         calibrate(state.vascular, tape, req.inputs["radius_um"].reshape(-1), cases, info, feedback)
         if not self._replays(o):
@@ -1050,23 +1050,24 @@ def synapse_drive(unit: UnitModel, params, request, window_s: float, *, rep: int
 @dataclass
 class FlowFeedback:
     """The flow fed back in the calibration's replays: every ``windows`` 50-ms windows (the coupling interval) the
-    units' inputs come from the flow at the replay's own radii and the inflow ``q0`` ([B] m^3/s, None: micro.q0),
-    as in the run (with ``pulsatile``, at the beat's mean inflow rather than its sub-step inflows). ``replays``: how
-    many such replays follow the one at the baseline inputs."""
+    units' inputs come from the flow at the replay's own radii, solved by the capillary ``driver`` on a copy of the
+    run's capillary state ``micro`` (:meth:`start`), as the run solves it: its inflow (with ``pulsatile`` the
+    beat's mean rather than its sub-step inflows), and a member whose radii leave the Pries law's range keeps its
+    last valid ones. ``replays``: how many such replays follow the one at the baseline inputs."""
 
-    flow: object  # micro.flow.CoupledFlow
-    q0: torch.Tensor | None
+    driver: micro_driver.CapillaryDriver
+    micro: micro_driver.CapillaryState
     windows: int
     replays: int
 
-    def inputs(self, radius_um: torch.Tensor, last: torch.Tensor) -> tuple[dict, torch.Tensor]:
-        """Network inputs ``[B * n]`` at the radii ``radius_um`` ``[B * n]`` (a member with a radius outside the Pries
-        law's range keeps ``last``, its last valid radii ``[B, n]`` in m, as the run does) and the radii used."""
-        r = radius_um.to(dtype=last.dtype, device=last.device).reshape(last.shape) * 1e-6
-        ok = (torch.isfinite(r) & (r > micro_driver.MIN_RADIUS_UM * 1e-6)).all(dim=1, keepdim=True)
-        r = torch.where(ok, r, last)
-        sol = self.flow.solve(r, q0=self.q0)
-        return {"p_transmural": sol.transmural.reshape(-1), "wss": sol.wall_shear_stress.reshape(-1)}, r
+    def start(self) -> micro_driver.CapillaryState:
+        """A copy of the run's capillary state at the network radii for one replay (the run's is not touched)."""
+        return replace(self.micro)
+
+    def inputs(self, state: micro_driver.CapillaryState, radius_um: torch.Tensor) -> dict:
+        """Network inputs ``[B * n]`` at the radii ``radius_um`` ``[B * n]`` (um) of the replay's ``state``."""
+        self.driver.set_inputs(state, {"radius_um": radius_um.reshape(state.radii.shape)})
+        return {"p_transmural": state.sol.transmural.reshape(-1), "wss": state.sol.wall_shear_stress.reshape(-1)}
 
 
 def calibrate(v, tape: SynapseTape, target_um: torch.Tensor, cases: int, info: dict,
@@ -1087,15 +1088,12 @@ def calibrate(v, tape: SynapseTape, target_um: torch.Tensor, cases: int, info: d
     deviation = []  # largest |mean(R) / R_seg - 1| of each replay
     code = st.merge(v.code.clone(), tape.code.repeat(cases).to(dev))
     for j in range(1 + (feedback.replays if feedback is not None else 0)):
-        y = v.y.clone()
-        net, last = v.net_inputs, None
-        if j:
-            last = target.reshape(-1, feedback.flow.net.n_segments).to(feedback.flow.dtype) * 1e-6
+        y, net = v.y.clone(), v.net_inputs
+        micro = feedback.start() if j else None
         r_sum = torch.zeros(y.shape[1], dtype=torch.float64, device=dev)
         for k in range(n_win):
             if j and k % feedback.windows == 0:
-                net, last = feedback.inputs(y[i_r], last)
-                net = {n: x.to(device=dev, dtype=dtype) for n, x in net.items()}
+                net = {n: x.to(device=dev, dtype=dtype) for n, x in feedback.inputs(micro, y[i_r]).items()}
             u = {"ca_astro": tile(drive["ca_astro"][k]), "glu_cleft": tile(drive["glu_cleft"][k])}
             y, replay_code = v.vas.advance(y, v.p, u | net, SLOW_DT_S, replay_code if k else code)
             r_sum += y[i_r].double()
