@@ -271,3 +271,29 @@ def test_a_member_solution_does_not_depend_on_its_place_in_the_batch():
         for name, a, b in zip(("p_vessel", "p_tissue", "flow", "wss", "transmural", "po2_vessel", "po2_tissue"),
                               together, alone):
             assert torch.equal(a[m], b[0]), (m, name, float((a[m] - b[0]).abs().max()))
+
+
+def test_input_sensitivity_matches_differences_of_the_coupled_solve(net, solved, radii):
+    """The Jacobian of (transmural pressure, wall shear stress) by the radii of the vessel network alone
+    (CoupledFlow.input_sensitivity, the tissue held) against central differences of the coupled 3D-1D direct solve
+    (relative step 1e-5) for four segments of the perturbed member, column by column, relative to the column's
+    largest entry. Measured: the shear stress within 0.06 %, the vessel-pressure part of the transmural pressure
+    within 0.06 %, the transmural pressure within 4.3 % (the tissue pressure next to the wall follows the vessel
+    pressure by a few per cent; left out)."""
+    flow, s = solved
+    r = radii[2:3]
+    jac = flow.input_sensitivity(r, flow.solve(r, method="direct"))[0]  # [2, e, j]
+    e = torch.as_tensor(net.edges)
+    for j in (0, 7, 20, int(flow.bc.inlet_segment[0])):
+        h = 1e-5 * float(r[0, j])
+        plus, minus = r.clone(), r.clone()
+        plus[0, j] += h
+        minus[0, j] -= h
+        a, b = flow.solve(plus, method="direct"), flow.solve(minus, method="direct")
+        d = lambda x, y: (x - y)[0] / (2 * h)  # noqa: E731
+        dp1 = d(a.p_vessel, b.p_vessel)
+        checks = ((jac[1, :, j], d(a.wall_shear_stress, b.wall_shear_stress), 2e-3),
+                  (jac[0, :, j], 0.5 * (dp1[e[:, 0]] + dp1[e[:, 1]]), 2e-3),
+                  (jac[0, :, j], d(a.transmural, b.transmural), 0.08))
+        for k, (mine, fd, tol) in enumerate(checks):
+            assert float((mine - fd).abs().max()) < tol * float(fd.abs().max()), (j, k)

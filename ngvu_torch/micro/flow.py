@@ -257,6 +257,55 @@ class CoupledFlow:
         bflux = self._boundary_with_leakage(b0, share, leak)
         return FlowSolution(p1, p3, q, q / area, wss, transmural, leak, bflux, q_in, iterations, residual)
 
+    def input_sensitivity(self, radii: torch.Tensor, sol: FlowSolution, q0: torch.Tensor | None = None
+                          ) -> torch.Tensor:
+        """The Jacobian of the units' network inputs by the radii, ``[B, 2, n_seg, n_seg]``: d(transmural,
+        wall shear stress)_e / dR_j (Pa/m) at the radii ``radii`` [B, n_seg] (m) of the solution ``sol``, for
+        the vessel network alone, the tissue pressure and the exchange held. With the incidence D (+1 at
+        edges[e, 0], -1 at edges[e, 1]), L = D diag(G) D^T and the boundary fluxes b(R) (Murray inflow, outflow
+        shares):
+
+            L dp/dR_j = db/dR_j - D_j G'_j dP_j,   D^T p = dP,   each component's weighted mean of dp = 0,
+            dQ_e/dR_j = delta_ej G'_e dP_e + G_e (D^T dp/dR_j)_e,
+            d tau_e/dR_j = 4 / (pi R_e^3) [delta_ej (mu'_e - 3 mu_e / R_e) |Q_e| + mu_e sign(Q_e) dQ_e/dR_j],
+            d p_tm,e/dR_j = (dp_a + dp_b) / 2   (a, b the segment's end nodes),
+
+        solved densely (L + sum_c alpha 1_c 1_c^T / n_c: the right-hand sides sum to zero on every component).
+        The derivatives of G, mu and b are central differences (relative step 1e-6; G and mu act elementwise,
+        b through the inlet and outlet radii alone). The leakage to the tissue, 1e-4-1e-3 of the flow, is left
+        out; tests/test_micro_flow.py compares the result with finite differences of the coupled 3D-1D solve."""
+        bsz, n_seg, n1 = radii.shape[0], self.net.n_segments, self.n1
+        a_idx, b_idx = (torch.as_tensor(self.net.edges[:, k], device=self.device) for k in range(2))
+        d = radii.new_zeros(n1, n_seg)
+        cols = torch.arange(n_seg, device=self.device)
+        d[a_idx, cols], d[b_idx, cols] = 1.0, -1.0
+        h = 1e-6 * radii
+        g, mu = self.conductance(radii), self.viscosity(radii)
+        dg = (self.conductance(radii + h) - self.conductance(radii - h)) / (2 * h)
+        dmu = (self.viscosity(radii + h) - self.viscosity(radii - h)) / (2 * h)
+        p1 = sol.p_vessel
+        dpress = p1[:, a_idx] - p1[:, b_idx]  # [B, E]
+        eye = torch.eye(n_seg, dtype=radii.dtype, device=self.device)
+        shifted = radii[:, None, :] + h[:, :, None] * eye  # [B, j, E]: R + h_j e_j
+        q0_rep = None if q0 is None else q0.repeat_interleave(n_seg)
+        bp = self.boundary_flux(shifted.reshape(-1, n_seg), q0_rep)[0].reshape(bsz, n_seg, n1)
+        bm = self.boundary_flux((radii[:, None, :] - h[:, :, None] * eye).reshape(-1, n_seg), q0_rep)[0]
+        db = (bp - bm.reshape(bsz, n_seg, n1)) / (2 * h[:, :, None])  # [B, j, n1]
+        rhs = db.transpose(1, 2) - d[None] * (dg * dpress)[:, None, :]  # [B, n1, j]
+        lap = (d[None] * g[:, None, :]) @ d.T[None]  # [B, n1, n1]
+        comp = torch.as_tensor(self.bc.components, dtype=torch.long, device=self.device)
+        ind = torch.nn.functional.one_hot(comp, self.bc.n_components).to(radii.dtype)  # [n1, C]
+        alpha = g.mean(dim=1)[:, None, None]
+        reg = ind @ (ind / ind.sum(dim=0)).T  # sum_c 1_c 1_c^T / n_c
+        dp = torch.linalg.solve(lap + alpha * reg, rhs)  # [B, n1, j]
+        dp = dp - ind @ (self._t(self.bc.mean_weights) @ dp)  # each component's weighted mean fixed
+        dq = torch.diag_embed(dg * dpress) + g[:, :, None] * (d.T[None] @ dp)  # [B, e, j]
+        q = sol.flow
+        dtau = 4 / (torch.pi * radii[:, :, None] ** 3) * (
+            torch.diag_embed((dmu - 3 * mu / radii) * q.abs()) + (mu * torch.sign(q))[:, :, None] * dq)
+        dtm = 0.5 * (dp[:, a_idx] + dp[:, b_idx])
+        return torch.stack([dtm, dtau], dim=1)
+
     def wall_average(self, f3: torch.Tensor) -> torch.Tensor:
         """A tissue field ``[B, n_cells]`` averaged over each segment's wall surface (the weights W of
         :mod:`.coupling`), ``[B, n_seg]``."""
