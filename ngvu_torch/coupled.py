@@ -9,8 +9,11 @@ Per coupling interval T (default the heart period, 1 s; option ``coupling_dt_s``
   3. the 3D-1D flow is solved at the radii of that moment (:class:`~ngvu_torch.micro.flow.CoupledFlow`);
   4. each unit gets its segment's transmural pressure (segment mean vessel pressure minus the tissue
      pressure averaged over its wall, Pa) and wall shear stress tau = 4 mu(R) |Q| / (pi R^3) (Pries
-     viscosity at the current radius, Pa), held over T (``coupling = "two-way"``); ``"one-way"`` is the
-     authors' pipeline: the units keep their default inputs and their radii drive the flow only;
+     viscosity at the current radius, Pa) (``coupling = "two-way"``). Between the flow solves they follow the
+     units' radii every 50-ms window through the network's Jacobian, x = x_k + J (R - R_k)
+     (``coupling_inputs = "linearized"``, the default; :class:`NetworkInputs`) or are held over T (``"held"``,
+     first order in T); ``"one-way"`` is the authors' pipeline: the units keep their default inputs and their
+     radii drive the flow only;
   5. oxygen advances over T by implicit steps with that interval's flows and radii;
   6. the units advance over T (:class:`~ngvu_torch.cell.unit.UnitModel`, multirate);
   7. their radii go into the flow solve of the next interval (the recorded flow belongs to the
@@ -75,7 +78,7 @@ from .integrate import splitting, status as st
 from .micro import driver as micro_driver
 from .micro.boundary import flow_boundary
 from .models import DriverBase, Observable
-from .units import PA_TO_MMHG
+from .units import PA_TO_MMHG, UM_TO_M
 
 NETWORK_VARIABLES = {
     "radius": Observable("um", "segment radius"),
@@ -114,7 +117,9 @@ FEEDBACK_STEP = 1.25  # the largest change of a unit's R0_pas by one calibration
 COUPLINGS = ("two-way", "one-way")
 UNIT_KINDS = ("full", "vascular", "frozen")
 INFLOWS = ("arterial", "fixed")
-OPTIONS = {"network": "synthetic:0", "coupling": "two-way", "coupling_dt_s": None, "pulsatile": False, "substeps": 10,
+COUPLING_INPUTS = ("linearized", "held")
+OPTIONS = {"network": "synthetic:0", "coupling": "two-way", "coupling_dt_s": None, "coupling_inputs": None,
+           "pulsatile": False, "substeps": 10,
            "units": "full", "inflow": "arterial", "calibrate": True, "calibration_s": 60.0, "calibration_feedback": 2,
            "stimulus": None,
            "control": False, "trace_s": 1.0, "representative": True, "vtk_dir": None, "vtk_every_s": 1.0,
@@ -280,7 +285,8 @@ class CoupledState:
 class CoupledModel(DriverBase):
     """The coupled model (model name ``coupled``). Options (:data:`OPTIONS`): ``network`` (a spec of
     :func:`ngvu_torch.data.resolve_network`, used when the request has none), ``coupling`` (two-way |
-    one-way), ``coupling_dt_s`` (default the heart period), ``pulsatile``, ``substeps`` (K),
+    one-way), ``coupling_dt_s`` (default the heart period), ``coupling_inputs`` (linearized | held; default linearized in
+    two-way), ``pulsatile``, ``substeps`` (K),
     ``units`` (full | vascular | frozen), ``inflow`` (arterial | fixed: ``micro.q0``), ``calibrate``,
     ``calibration_s``, ``calibration_feedback`` (replays with the flow fed back, integer >= 0), ``stimulus``,
     ``control``, ``trace_s`` (fine traces of the representative unit over the first seconds, 0: none),
@@ -327,6 +333,14 @@ class CoupledModel(DriverBase):
                                    and dt > 0):
             raise ConfigError(f"options: coupling_dt_s = {dt!r}; allowed: a finite number > 0 s (a multiple of "
                               f"{SLOW_DT_MS:g} ms and of the oxygen step)")
+        ci = o["coupling_inputs"]
+        if ci is None:
+            ci = "linearized" if o["coupling"] == "two-way" else "held"
+        elif ci not in COUPLING_INPUTS:
+            raise ConfigError(f"options: coupling_inputs = {ci!r}; allowed: {', '.join(COUPLING_INPUTS)}")
+        elif ci == "linearized" and o["coupling"] != "two-way":
+            raise ConfigError("options: coupling_inputs = 'linearized' needs coupling = 'two-way' (one-way units keep "
+                              "their default inputs)")
         k = o["substeps"]
         if not (isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 1):
             raise ConfigError(f"options: substeps = {k!r}; allowed: an integer >= 1")
@@ -341,7 +355,7 @@ class CoupledModel(DriverBase):
             raise ConfigError("options: control = true needs a stimulus (the control is the run without it)")
         if o["vtk_dir"] is not None and not isinstance(o["vtk_dir"], str):
             raise ConfigError(f"options: vtk_dir = {o['vtk_dir']!r}; allowed: a directory path")
-        out = {**o, "substeps": int(k), "calibration_feedback": int(fb), "stimulus": stim}
+        out = {**o, "coupling_inputs": ci, "substeps": int(k), "calibration_feedback": int(fb), "stimulus": stim}
         out |= self.micro.parse_options(micro) | {"oxygen_preset": micro.get("oxygen_preset")}  # None: the run's preset
         if o["units"] == "full":
             out |= self.unit.parse_options(rest)
@@ -678,7 +692,7 @@ class CoupledModel(DriverBase):
         feedback = None
         if o["coupling"] == "two-way" and o["calibration_feedback"]:
             feedback = FlowFeedback(self.micro, micro, round(self.grain_ms(params, request) / SLOW_DT_MS),
-                                    o["calibration_feedback"])
+                                    o["calibration_feedback"], o["coupling_inputs"] == "linearized")
         calibrate(state.vascular, tape, req.inputs["radius_um"].reshape(-1), cases, info, feedback)
         if not self._replays(o):
             return state, None
@@ -707,10 +721,9 @@ class CoupledModel(DriverBase):
             if n_sub > 1:
                 self._set_flow(state, state.q_sub[:, j])
             state.q0_sum += state.q_sub[:, j] / n_sub
-            sol = state.micro.sol
             net_inputs = None
             if o["coupling"] == "two-way":
-                net_inputs = {"p_transmural": sol.transmural, "wss": sol.wall_shear_stress}
+                net_inputs = NetworkInputs.of(state.micro, o["coupling_inputs"] == "linearized")
             with _timed(state.info, "oxygen"):
                 self.micro.advance(state.micro, sub_s)
             if state.units is not None:
@@ -723,20 +736,29 @@ class CoupledModel(DriverBase):
             self._write_vtk(state)
 
     def _advance_units(self, state, duration_s, net_inputs, o) -> None:
+        """The units over ``duration_s`` with the network inputs ``net_inputs`` of the interval's flow solve
+        (:class:`NetworkInputs`; None: their defaults, one-way), updated to the units' radii every window where
+        linearized."""
         units = state.units
-        m_all = state.radius_um.shape[0]
-        n = state.radius_um.shape[1]
-        shaped = None if net_inputs is None else {k: v.reshape(m_all, n) for k, v in net_inputs.items()}
+        m_all, n = state.radius_um.shape
+        windows = round(duration_s / SLOW_DT_S)
+        v = units if o["units"] == "vascular" else units.vascular
+        i_r = vas_mod.SCHEMA.idx["radius"]
+
+        def hold(w):  # the inputs of window w of the interval
+            if net_inputs is not None and (net_inputs.jac is not None or w == 0):
+                x = net_inputs.at(v.y[i_r].reshape(m_all, n))
+                self.unit._hold(v, x)
+
         if o["units"] == "vascular":
-            self.unit._hold(units, shaped)
-            for _ in range(round(duration_s / SLOW_DT_S)):
+            for w in range(windows):
+                hold(w)
                 UnitModel.vascular_window(units, {})
                 self._add_window_radius(state, units)
             return
-        self.unit._hold(units.vascular, shaped)
         rep = self._rep_index(state.micro.flow.net, state.micro.flow.bc) if o["representative"] else None
-        v = units.vascular
-        for _ in range(round(duration_s / SLOW_DT_S)):
+        for w in range(windows):
+            hold(w)
             k = round(state.t_s / SLOW_DT_S)
             if state.tape is not None and k < state.tape.windows:
                 u = {n: x[k].to(device=v.y.device, dtype=v.y.dtype) for n, x in state.tape.inputs.items()}
@@ -1048,26 +1070,60 @@ def synapse_drive(unit: UnitModel, params, request, window_s: float, *, rep: int
 
 
 @dataclass
+class NetworkInputs:
+    """The units' network inputs between two flow solves: the transmural pressure and wall shear stress
+    ``x`` (name -> [B, n_seg], Pa) of the solve at the radii ``r_m`` [B, n_seg] (m) and, where linearized, their
+    Jacobian by the radii ``jac`` [B, 2, n_seg, n_seg] (Pa/m, :meth:`CoupledFlow.input_sensitivity
+    <ngvu_torch.micro.flow.CoupledFlow.input_sensitivity>`), so that a unit's radius R, changing within the
+    interval, acts on its own and its neighbours' inputs at once: x(R) = x_k + J (R - R_k), the shear stress
+    kept >= 0. Held inputs (``jac`` None) lag the radii by their change over the interval, an error first order
+    in T with the constant of the whole feedback; linearized, only the tissue pressure's share (a few per cent of
+    the transmural sensitivity) and the second-order remainder lag. Measured in docs/coupled.md."""
+
+    x: dict
+    r_m: torch.Tensor
+    jac: torch.Tensor | None
+
+    @classmethod
+    def of(cls, micro: micro_driver.CapillaryState, linearized: bool) -> "NetworkInputs":
+        """The inputs of the capillary state's present flow solution."""
+        sol = micro.sol
+        x = {"p_transmural": sol.transmural, "wss": sol.wall_shear_stress}
+        jac = micro.flow.input_sensitivity(micro.radii, sol, micro.q0) if linearized else None
+        return cls(x, micro.radii, jac)
+
+    def at(self, radius_um: torch.Tensor) -> dict:
+        """The inputs ``[B, n_seg]`` at the units' radii ``radius_um`` [B, n_seg] (um)."""
+        if self.jac is None:
+            return self.x
+        dr = radius_um.to(self.r_m.dtype) * UM_TO_M - self.r_m
+        d = torch.einsum("bkej,bj->bke", self.jac, dr)
+        return {"p_transmural": self.x["p_transmural"] + d[:, 0], "wss": (self.x["wss"] + d[:, 1]).clamp_min(0.0)}
+
+
+@dataclass
 class FlowFeedback:
     """The flow fed back in the calibration's replays: every ``windows`` 50-ms windows (the coupling interval) the
     units' inputs come from the flow at the replay's own radii, solved by the capillary ``driver`` on a copy of the
     run's capillary state ``micro`` (:meth:`start`), as the run solves it: its inflow (with ``pulsatile`` the
     beat's mean rather than its sub-step inflows), and a member whose radii leave the Pries law's range keeps its
-    last valid ones. ``replays``: how many such replays follow the one at the baseline inputs."""
+    last valid ones; ``linearized`` as the run's ``coupling_inputs`` (:class:`NetworkInputs`). ``replays``: how
+    many such replays follow the one at the baseline inputs."""
 
     driver: micro_driver.CapillaryDriver
     micro: micro_driver.CapillaryState
     windows: int
     replays: int
+    linearized: bool
 
     def start(self) -> micro_driver.CapillaryState:
         """A copy of the run's capillary state at the network radii for one replay (the run's is not touched)."""
         return replace(self.micro)
 
-    def inputs(self, state: micro_driver.CapillaryState, radius_um: torch.Tensor) -> dict:
-        """Network inputs ``[B * n]`` at the radii ``radius_um`` ``[B * n]`` (um) of the replay's ``state``."""
+    def inputs(self, state: micro_driver.CapillaryState, radius_um: torch.Tensor) -> NetworkInputs:
+        """The network inputs at the radii ``radius_um`` ``[B * n]`` (um) of the replay's ``state``."""
         self.driver.set_inputs(state, {"radius_um": radius_um.reshape(state.radii.shape)})
-        return {"p_transmural": state.sol.transmural.reshape(-1), "wss": state.sol.wall_shear_stress.reshape(-1)}
+        return NetworkInputs.of(state, self.linearized)
 
 
 def calibrate(v, tape: SynapseTape, target_um: torch.Tensor, cases: int, info: dict,
@@ -1092,8 +1148,11 @@ def calibrate(v, tape: SynapseTape, target_um: torch.Tensor, cases: int, info: d
         micro = feedback.start() if j else None
         r_sum = torch.zeros(y.shape[1], dtype=torch.float64, device=dev)
         for k in range(n_win):
-            if j and k % feedback.windows == 0:
-                net = {n: x.to(device=dev, dtype=dtype) for n, x in feedback.inputs(micro, y[i_r]).items()}
+            if j and (k % feedback.windows == 0):
+                fed = feedback.inputs(micro, y[i_r])
+            if j and (k % feedback.windows == 0 or fed.jac is not None):
+                shape = micro.radii.shape
+                net = {n: x.reshape(-1).to(device=dev, dtype=dtype) for n, x in fed.at(y[i_r].reshape(shape)).items()}
             u = {"ca_astro": tile(drive["ca_astro"][k]), "glu_cleft": tile(drive["glu_cleft"][k])}
             y, replay_code = v.vas.advance(y, v.p, u | net, SLOW_DT_S, replay_code if k else code)
             r_sum += y[i_r].double()

@@ -24,10 +24,11 @@ from ngvu_torch.models import get_model
 from ngvu_torch.params import load_params
 
 LONG = os.environ.get("NGVU_LONG") == "1"
-# The coupling error against T = 0.25 s, paper preset over 20 s, max over segments and 1-s records. First complete
-# run (stop 21): T = 1 s radius 7.4 %, flow 16.1 %; T = 0.5 s 2.4 %, 5.7 %: first order in T (a third). The former
-# bound of 2 % / 5 % at T = 1 s failed; the bound now holds at T = 0.5 s (set after that run, with its margin).
-COUPLING_TOL = {"radius": 0.03, "flow": 0.07}  # T = 0.5 s against T = 0.25 s
+# The coupling error against T = 0.25 s, paper preset over 20 s, max over segments and 1-s records. With the inputs
+# held over T (stop 21): T = 1 s radius 7.4 %, flow 16.1 %; T = 0.5 s 2.4 %, 5.7 %: first order in T. With the
+# inputs linearized in the radii (2026-12-24): T = 1 s 0.88 %, 1.92 %; T = 0.5 s 0.19 %, 0.39 %: second order
+# (held, the same day: T = 1 s 8.3 %, 19.1 %). The bound holds at T = 1 s, with a margin of 1.6.
+COUPLING_TOL = {"radius": 0.015, "flow": 0.03}  # T = 1 s and 0.5 s against T = 0.25 s, linearized inputs
 SMALL = dict(n_segments=12, n_boundary=4, n_loops=1, through_vessel=False)
 FAST = {"inflow": "fixed", "grid": 8, "oxygen_preset": "seed"}  # the linear oxygen: fast steady solves
 
@@ -108,13 +109,15 @@ def test_pulsatile_mean_flow_equals_the_flow_of_the_mean_inflow(net):
 
 
 def test_feedback_acts(net):
-    """After a doubling of the inflow, two-way units see the new pressure and shear stress and change their
-    radius; one-way units (default inputs) do not, so the flows differ where the radii do."""
+    """After a 20 % step of the inflow, two-way units see the new pressure and shear stress and change their
+    radius; one-way units (default inputs) do not, so the flows differ where the radii do. (A doubling, used
+    before, drives one capillary of this small network to collapse, below 5 % of its radius, even at T = 0.05 s.)"""
     runs = {}
     for coupling in ("two-way", "one-way"):
         model, params, request = _driver(net, units="vascular", coupling=coupling)
         state = model.init(params, request)
-        state.q0, state.q_sub = state.q0 * 2, state.q_sub * 2
+        state.q0, state.q_sub = state.q0 * 1.2, state.q_sub * 1.2
+        model._set_flow(state, state.q0)
         model.advance(state, 3.0)
         runs[coupling] = model.observe(state, ["radius", "flow"])
     r2, r1 = runs["two-way"]["radius"][0], runs["one-way"]["radius"][0]
@@ -126,6 +129,32 @@ def test_feedback_acts(net):
     # the segment that dilates most carries more flow with the feedback than without
     k = int(torch.argmax(r2 / r1))
     assert float(q2[k]) > float(q1[k])
+
+
+def test_linearized_inputs_follow_the_radii_within_the_interval(net):
+    """A 20 % step of the inflow: the vascular units constrict within a few tenths of a second. Against the run that
+    solves the flow every 50-ms window (T = 0.05 s, where held and linearized inputs are the same), at the 0.2-s
+    records over 1 s: T = 0.2 s with the inputs held over the interval is off by about 1 % in radius and flow (the
+    lag of the feedback, first order in T); with the inputs linearized in the radii (coupling_inputs, the
+    default) by less than a tenth of that. Measured: held 0.98 % / 1.45 %, linearized 0.07 % / 0.11 %."""
+    def run(dt, inputs):
+        model, params, request = _driver(net, units="vascular", duration_s=1.0, coupling_dt_s=dt, oxygen_dt_s=0.05,
+                                         coupling_inputs=inputs)
+        state = model.init(params, request)
+        state.q0, state.q_sub = state.q0 * 1.2, state.q_sub * 1.2
+        model._set_flow(state, state.q0)
+        out = []
+        for _ in range(5):
+            model.advance(state, 0.2)
+            o = model.observe(state, ["radius", "flow"])
+            out.append(torch.stack([o["radius"][0], o["flow"][0]]))
+        return torch.stack(out)
+
+    ref = run(0.05, "held")
+    err = {inputs: ((run(0.2, inputs) - ref).abs() / ref.abs()).amax(dim=(0, 2)) for inputs in ("held", "linearized")}
+    assert float(err["held"].min()) > 5e-3, err
+    assert bool((err["linearized"] < 0.1 * err["held"]).all()), err
+    assert float(err["linearized"].max()) < 2e-3, err
 
 
 def test_members_split_across_workers_equal_one_process(net):
@@ -270,7 +299,8 @@ def test_bad_options_are_refused_before_work(net):
                           ({"pulsatile": True, "coupling_dt_s": 0.5}, "heart period"),
                           ({"pulsatile": True, "substeps": 3}, "divide"), ({"noise": False, "units": "vascular"},
                                                                           "options of the NGVU unit"),
-                          ({"substeps": 0}, "integer >= 1")):
+                          ({"substeps": 0}, "integer >= 1"), ({"coupling_inputs": "lagged"}, "linearized, held"),
+                          ({"coupling": "one-way", "coupling_inputs": "linearized"}, "needs coupling = 'two-way'")):
         with pytest.raises(ConfigError, match=word):
             _driver(net, **options)
     with pytest.raises(ConfigError, match="need units = full"):
@@ -324,27 +354,30 @@ def test_coupled_long_baseline_consistency():
     assert float(ds.unit_radius.std()) > 0.01 * float(ds.unit_radius.mean())  # the fluctuations are kept
 
 
-@pytest.mark.skipif(not LONG, reason="full NGVU units, three runs of 20 s (22 min in all on the 2-core CPU, a cold "
+@pytest.mark.skipif(not LONG, reason="full NGVU units, four runs of 20 s (15 min in all on the 2-core CPU, a cold "
                     "compile included); run with NGVU_LONG=1 -k coupling_convergence")
 def test_coupled_long_coupling_convergence():
-    """Paper preset, 50 units, 20 s, two-way at T = 1, 0.5 and 0.25 s (the same random streams, the same
-    oxygen step): the radius and flow of every segment at the common 1-s records differ by no more than
-    COUPLING_TOL between T = 0.5 s and T = 0.25 s, and the difference is first order in T: the 1-s difference is
-    2-4.5 times the 0.5-s one (3 for an error c T: (1 - 0.25) / (0.5 - 0.25)). The lag of the held inputs is the
-    only difference; the synapse paths are the same. About 22 min on this CPU with a cold compile."""
-    runs = {T: ngvu.simulate("coupled", duration_s=20.0, record=["radius", "flow"], compile=True,
-                             options={"inflow": "fixed", "grid": 16, "coupling_dt_s": T, "oxygen_dt_s": 0.05,
-                                      "trace_s": 0.0})
-            for T in (1.0, 0.5, 0.25)}
-    common = runs[1.0].time.values
+    """Paper preset, 50 units, 20 s, two-way at T = 1, 0.5 and 0.25 s with the default linearized inputs (the same
+    random streams, the same oxygen step): the radius and flow of every segment at the common 1-s records differ
+    by no more than COUPLING_TOL from T = 0.25 s; the difference is second order in T (the 1-s difference is 3.5-7
+    times the 0.5-s one; c T^2 gives (1 - 1/16) / (1/4 - 1/16) = 5), and a quarter or less of that with the inputs
+    held over T = 1 s (the first-order lag of the feedback). About 15 min on this CPU with a cold compile."""
+    cases = ((1.0, "linearized"), (0.5, "linearized"), (0.25, "linearized"), (1.0, "held"))
+    runs = {c: ngvu.simulate("coupled", duration_s=20.0, record=["radius", "flow"], compile=True,
+                             options={"inflow": "fixed", "grid": 16, "coupling_dt_s": c[0], "coupling_inputs": c[1],
+                                      "oxygen_dt_s": 0.05, "trace_s": 0.0})
+            for c in cases}
+    ref = runs[(0.25, "linearized")]
+    common = runs[(1.0, "linearized")].time.values
     diff = {}
-    for T in (1.0, 0.5):
-        a, b = runs[T].sel(time=common), runs[0.25].sel(time=common)
-        diff[T] = {v: float((abs(a[v] - b[v]) / abs(b[v])).max()) for v in ("radius", "flow")}
-    print("coupling convergence against T = 0.25 s (max relative difference):", diff)
+    for c in (cases[0], cases[1], cases[3]):
+        a, b = runs[c].sel(time=common), ref.sel(time=common)
+        diff[c] = {v: float((abs(a[v] - b[v]) / abs(b[v])).max()) for v in ("radius", "flow")}
+    print("coupling convergence against T = 0.25 s, linearized (max relative difference):", diff)
     for v, tol in COUPLING_TOL.items():
-        assert diff[0.5][v] < tol, (v, diff)
-        assert 2.0 < diff[1.0][v] / diff[0.5][v] < 4.5, (v, diff)
+        assert diff[(1.0, "linearized")][v] < tol and diff[(0.5, "linearized")][v] < tol, (v, diff)
+        assert 3.5 < diff[(1.0, "linearized")][v] / diff[(0.5, "linearized")][v] < 7.0, (v, diff)
+        assert diff[(1.0, "linearized")][v] < 0.25 * diff[(1.0, "held")][v], (v, diff)
 
 
 @pytest.mark.skipif(not LONG, reason="full NGVU units with a paired control over 12 s (about 15 min of one core); "

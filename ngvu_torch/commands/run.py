@@ -13,7 +13,7 @@ import json
 import numpy as np
 
 from ..backend import DTYPES, parse_device, parse_dtype
-from ..coupled import COUPLINGS, INFLOWS, OPTIONS, UNIT_KINDS, VARIABLES, parse_stimulus
+from ..coupled import COUPLING_INPUTS, COUPLINGS, INFLOWS, OPTIONS, UNIT_KINDS, VARIABLES, parse_stimulus
 from ..errors import ConfigError, check_range
 from ..integrate import status as st
 from ..micro.driver import OPTIONS as MICRO_DEFAULTS
@@ -40,6 +40,9 @@ def add_arguments(p) -> None:
                    "authors' pipeline: units on their default inputs, radii drive the flow)")
     p.add_argument("--coupling-dt", type=float, metavar="S", help="coupling interval in s (default the heart "
                    "period, 1 s; a multiple of 0.05 s and of the oxygen step)")
+    p.add_argument("--coupling-inputs", choices=COUPLING_INPUTS, help="two-way: the units' pressure and shear "
+                   "stress between the flow solves, linearized in the radii every 50-ms window (default) or held "
+                   "over the interval (first order in it); docs/coupled.md")
     p.add_argument("--pulsatile", action="store_true", help="resolve the beat: the arterial waveform at the PICA "
                    "outlet in --substeps parts per beat")
     p.add_argument("--substeps", type=int, default=OPTIONS["substeps"], help="flow solves per beat with "
@@ -98,6 +101,8 @@ def options(args) -> dict:
         opts["oxygen_dt_s"] = args.oxygen_dt
     if args.coupling_dt is not None:
         opts["coupling_dt_s"] = args.coupling_dt
+    if args.coupling_inputs is not None:
+        opts["coupling_inputs"] = args.coupling_inputs
     if args.vtk:
         opts |= {"vtk_dir": args.vtk, "vtk_every_s": args.vtk_every, "vtk_overwrite": args.overwrite}
     return opts
