@@ -7,6 +7,7 @@ I/O) and the seed authors' pipeline beside it (295 s of Octave per vessel-second
     python benchmarks/coupled_throughput.py --duration 4 --members 1 4    # a quick look
     python benchmarks/coupled_throughput.py --duration 10 --members 1 --baseline   # with the synapse stepped twice
     python benchmarks/coupled_throughput.py --duration 3 --network synthetic:0 --warm-up   # 16 members against 1
+    python benchmarks/coupled_throughput.py --duration 3 --members 1 --inputs linearized held   # their cost
 
 ``--baseline`` also runs each member count the way the model ran before the calibration's synapse was
 replayed (``CoupledModel.replay = False``: the run steps the synapse again over the calibration window).
@@ -43,6 +44,8 @@ def main(argv=None) -> int:
                     "implies --warm-up")
     ap.add_argument("--warm-up", action="store_true", help="first one beat per member count in this process, so "
                     "that no row pays the process's one-time tracing of the compiled steps")
+    ap.add_argument("--inputs", nargs="+", default=["linearized"], choices=("linearized", "held"),
+                    help="coupling_inputs of the rows (default linearized; held: the inputs held over each beat)")
     ap.add_argument("--json", default=str(Path(__file__).parent / "results" / "coupled_throughput.json"))
     args = ap.parse_args(argv)
 
@@ -58,12 +61,13 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             ngvu.simulate("coupled", members=m, duration_s=1.0, options={"network": network}, compile=True)
             print(f"warm-up, {m} member(s), one beat (tracing of the compiled steps): {elapsed(t0):.1f} s", flush=True)
-    for m, replay in [(m, r) for m in args.members for r in ((True, False) if args.baseline else (True,))]:
+    for m, replay, inputs in [(m, r, i) for m in args.members for r in ((True, False) if args.baseline else (True,))
+                              for i in args.inputs]:
         CoupledModel.replay = replay
         t0 = time.perf_counter()
-        ds = ngvu.simulate("coupled", members=m, duration_s=args.duration, options={"network": network},
-                           compile=True, progress=True)
-        wall = elapsed(t0, f"{m} members, replay {replay}")
+        ds = ngvu.simulate("coupled", members=m, duration_s=args.duration, compile=True, progress=True,
+                           options={"network": network, "coupling_inputs": inputs})
+        wall = elapsed(t0, f"{m} members, replay {replay}, inputs {inputs}")
         t1 = time.perf_counter()
         with tempfile.TemporaryDirectory() as d:
             write_dataset(ds, Path(d) / "run.zarr")
@@ -72,20 +76,20 @@ def main(argv=None) -> int:
         rel = (ds.radius_mean.mean("time") / ds.segment_radius).values  # the time mean over every 50-ms window
         sampled = (ds.radius.mean("time") / ds.segment_radius).values  # the mean of the 1-s records
         unit_s = m * ds.sizes["segment"] * args.duration
-        rows.append({"members": m, "replay": replay, "wall_s": wall, "io_s": io, **{f"{k}_s": checked(v, k) for k, v in timing.items()
+        rows.append({"members": m, "replay": replay, "inputs": inputs, "wall_s": wall, "io_s": io, **{f"{k}_s": checked(v, k) for k, v in timing.items()
                                                                    if v > 0},
                      "unit_s_per_wall_s": unit_s / wall, "x_authors_0d": unit_s * AUTHORS_S_PER_UNIT_S / wall,
                      "mean_radius_rel_err_max": float(np.abs(rel - 1).max()),
                      "sampled_radius_rel_err_max": float(np.abs(sampled - 1).max()),
                      "status": [int(s) for s in ds.status.values]})
     keys = sorted({k for r in rows for k in r if k.endswith("_s") and k not in ("wall_s", "unit_s_per_wall_s")})
-    head = ["members", "replay", "wall_s", *keys, "unit_s_per_wall_s", "x_authors_0d", "mean_radius_rel_err_max",
+    head = ["members", "replay", "inputs", "wall_s", *keys, "unit_s_per_wall_s", "x_authors_0d", "mean_radius_rel_err_max",
             "sampled_radius_rel_err_max"]
     print(f"coupled model, network {network}, {args.duration:g} s, paper preset, two-way, compiled units")
     print(" | ".join(head))
     for r in rows:
         print(" | ".join(f"{r.get(k, 0):.4g}" if isinstance(r.get(k, 0), float) else str(r.get(k)) for k in head))
-    runs = [r for r in rows if r["replay"]]
+    runs = [r for r in rows if r["replay"] and r["inputs"] == args.inputs[0]]
     if len(runs) > 1:
         print(f"{runs[-1]['members']} members / {runs[0]['members']} member(s) wall time: "
               f"{runs[-1]['wall_s'] / runs[0]['wall_s']:.2f}")

@@ -37,9 +37,9 @@ can be unstable, vasomotion) and scales R0_pas and the initial radius by R_seg /
 shear term (``nitric_oxide.wss_radius_factor = 0``, set by this model in two-way) the wall equations
 are homogeneous of degree one in (R, R0_pas), so the scaled replay has exactly the segment radius
 as its time mean over W at the baseline inputs; (d) in two-way coupling repeats (c) ``calibration_feedback``
-times (default 2) with the inputs of the flow at the replay's own radii every coupling interval, as the run
-feeds them (:class:`FlowFeedback`; each such update at most a factor FEEDBACK_STEP), since the run's mean inputs
-differ from the baseline ones where the radii swing. The spontaneous astrocytic oscillations and the radius
+times (default 2) with the inputs of the flow at the replay's own radii every coupling interval (linearized in
+between), as the run feeds them (:class:`FlowFeedback`; each such update at most a factor FEEDBACK_STEP), since
+the run's mean inputs differ from the baseline ones where the radii swing. The spontaneous astrocytic oscillations and the radius
 fluctuations they cause are kept. The synapse is stepped only once: a run without stimulus replays the calibration's
 synapse over W (:class:`SynapseTape`: its outputs, the representative unit's records and traces, the
 recorded synapse variables; bitwise what stepping it again gives) and goes on from its state at W, so
@@ -285,8 +285,8 @@ class CoupledState:
 class CoupledModel(DriverBase):
     """The coupled model (model name ``coupled``). Options (:data:`OPTIONS`): ``network`` (a spec of
     :func:`ngvu_torch.data.resolve_network`, used when the request has none), ``coupling`` (two-way |
-    one-way), ``coupling_dt_s`` (default the heart period), ``coupling_inputs`` (linearized | held; default linearized in
-    two-way), ``pulsatile``, ``substeps`` (K),
+    one-way), ``coupling_dt_s`` (default the heart period), ``coupling_inputs`` (linearized | held; default
+    linearized in two-way), ``pulsatile``, ``substeps`` (K),
     ``units`` (full | vascular | frozen), ``inflow`` (arterial | fixed: ``micro.q0``), ``calibrate``,
     ``calibration_s``, ``calibration_feedback`` (replays with the flow fed back, integer >= 0), ``stimulus``,
     ``control``, ``trace_s`` (fine traces of the representative unit over the first seconds, 0: none),
