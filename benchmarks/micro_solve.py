@@ -55,7 +55,7 @@ def measure(batch: int, grid_n: int, scipy_members: int, network: str | None, de
     ops = ox.operators(sol, radii)
     c = radii.new_zeros(batch, ox.n)
     t = time.perf_counter()
-    _, newton, krylov = ox.step(c, ops, 0.1)
+    _, newton, krylov, _ = ox.step(c, ops, 0.1)
     t_ox = elapsed(t)
     rss_torch = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # before any scipy factorisation
     k = min(scipy_members, batch)

@@ -196,7 +196,7 @@ def timestep(args) -> dict:
         c, its, kr, at = c0, 0, 0, []
         t = time.perf_counter()
         for k in range(1, steps + 1):
-            c, it, kk = ox.step(c, ops, dt)
+            c, it, kk, _ = ox.step(c, ops, dt)
             its, kr = its + it, kr + kk
             if abs(k * dt - round(k * dt)) < 1e-9:
                 at.append(c)

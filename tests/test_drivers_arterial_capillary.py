@@ -128,7 +128,7 @@ def test_capillary_driver_wraps_the_flow_and_the_oxygen_solvers(capillary_refere
     ds = simulate("capillary", duration_s=0.2, record_dt_ms=100.0, options={"grid": 8})
     radii = torch.as_tensor(net.radii)[None]
     sol = flow.solve(radii)
-    _, c = ox.transient(sol, radii, 0.2, 0.1, start=ox.steady(sol, radii))
+    _, c, _ = ox.transient(sol, radii, 0.2, 0.1, start=ox.steady(sol, radii))
     assert ds.flow.dims == ("member", "segment", "time") and ds.sizes["segment"] == net.n_segments
     assert ds.po2_tissue_mean.dims == ("member", "time") and ds.po2_segment.attrs["units"] == "mmHg"
     np.testing.assert_array_equal(ds.flow.values[..., -1], m3s_to_cm3s(sol.flow).numpy())
@@ -186,6 +186,34 @@ def test_capillary_members_alike_share_one_steady_solve(capillary_reference, mon
     for m, q0 in enumerate([0.4, 0.5, 0.4]):
         assert torch.equal(both[m], start([q0])[0])
     assert not torch.equal(both[0], both[1])
+
+
+def test_capillary_failed_oxygen_solve_is_a_member_status(capillary_reference):
+    """A member whose oxygen Newton solve fails (here a non-finite pO2) gets SOLVER_FAILURE, keeps its state and is
+    not solved again, while the other members go on bitwise as without it; a solve that runs out of iterations
+    reports its members as not converged instead of raising, and members not live are not touched."""
+    net, flow, ox = capillary_reference
+    driver = get_model("capillary")
+    params = load_params(["micro"])
+    req = driver.request(params, member_ids=torch.arange(3), duration_s=0.2, record=("flow",), options={"grid": 8})
+    clean, bad = driver.init(params, req), driver.init(params, req)
+    bad.c = bad.c.clone()
+    bad.c[1, 0] = float("nan")
+    clean, bad = driver.advance(clean, 0.1), driver.advance(bad, 0.1)
+    assert driver.status(clean).tolist() == [st.OK] * 3
+    assert driver.status(bad).tolist() == [st.OK, st.SOLVER_FAILURE, st.OK]
+    assert torch.equal(bad.c[[0, 2]], clean.c[[0, 2]])
+    frozen = bad.c[1].clone()
+    clean, bad = driver.advance(clean, 0.1), driver.advance(bad, 0.1)
+    assert torch.equal(bad.c[[0, 2]], clean.c[[0, 2]])
+    torch.testing.assert_close(bad.c[1], frozen, rtol=0, atol=0, equal_nan=True)
+    assert driver.status(bad).tolist() == [st.OK, st.SOLVER_FAILURE, st.OK]
+    radii = torch.as_tensor(net.radii)[None].repeat(2, 1)
+    ops = ox.operators(flow.solve(radii), radii)
+    start = torch.zeros(2, ox.n, dtype=radii.dtype)
+    c, iterations, _, converged = ox._newton(start, ops, max_newton=1, live=torch.tensor([True, False]))
+    assert iterations == 1 and converged.tolist() == [False, False]
+    assert bool((c[0] > 0).any()) and torch.equal(c[1], start[1])
 
 
 @pytest.mark.parametrize("kwargs, message", [

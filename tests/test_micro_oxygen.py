@@ -56,7 +56,8 @@ def test_transient_tends_to_steady(setup, steady):
     flow, ps, radii, sol = setup
     ox, st = steady[False]
     steady = torch.cat([st.po2_vessel, st.po2_tissue], dim=1)
-    times, states = ox.transient(sol, radii, duration=12.0, dt=0.5, record_every=4)
+    times, states, converged = ox.transient(sol, radii, duration=12.0, dt=0.5, record_every=4)
+    assert bool(converged.all()) and bool(st.converged.all())
     err = [float(((s - steady).abs().max(dim=1).values / steady.abs().max(dim=1).values).max()) for s in states]
     assert times.tolist() == pytest.approx([2.0, 4.0, 6.0, 8.0, 10.0, 12.0])
     assert all(a > b for a, b in zip(err, err[1:]))

@@ -88,7 +88,7 @@ def test_o2_mass_balance_steady_and_transient(brain99, preset, hill, flows):
     ops = ox.operators(sol, radii)
     old = 0.6 * c
     for dt in (0.05, 0.5):
-        new, _, _ = ox.step(old, ops, dt)
+        new, _, _, _ = ox.step(old, ops, dt)
         bt = ox.budget(new, ops, old, dt)
         err = (bt["delivered"] - bt["consumed"] - bt["outflow"] - bt["storage"]).abs() / bt["delivered"]
         assert float(err.max()) < 1e-9, (dt, err)

@@ -114,16 +114,16 @@ def run(args) -> int:
     ops = ox.operators(sol, radii)
     if args.oxygen == "steady":
         state = ox.steady(sol, radii)
-        c, times = torch.cat([state.po2_vessel, state.po2_tissue], dim=1)[None], None
+        c, times, converged = torch.cat([state.po2_vessel, state.po2_tissue], dim=1)[None], None, state.converged
     else:
         every = max(1, int(round(args.record_dt / args.dt)))
-        times, c = ox.transient(sol, radii, args.duration, args.dt, every, progress=not args.no_progress)
+        times, c, converged = ox.transient(sol, radii, args.duration, args.dt, every, progress=not args.no_progress)
     budgets = [ox.budget(ck, ops) for ck in c]
     po2_v, po2_t = c[:, :, : flow.n1].transpose(0, 1), c[:, :, flow.n1:].transpose(0, 1)
     if times is None:
         po2_v, po2_t = po2_v[:, 0], po2_t[:, 0]
     inside = torch.as_tensor(((grid.centres() >= net.box_lo) & (grid.centres() <= net.box_hi)).all(axis=1))
-    ds = _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times, budgets, inside, args.flows)
+    ds = _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times, budgets, inside, args.flows, converged)
     config = {"network": args.network or f"synthetic:{args.synthetic or 0}", "grid": args.grid,
               "oxygen": args.oxygen, "oxygen_preset": preset, "hill": args.hill, "flows": args.flows,
               "radii_scale": args.radii_scale, "members": args.members,
@@ -156,9 +156,10 @@ def _o2_summary(ds: xr.Dataset) -> str:
             + ", ".join(f"{int(k)}: {pv[k]:.1f}" for k in outlets) + " mmHg")
 
 
-def _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times, budgets, inside, flows) -> xr.Dataset:
+def _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times, budgets, inside, flows, converged) -> xr.Dataset:
     """The run as an xarray Dataset with units on every variable (:func:`ngvu_torch.outputs.dataset`);
-    ``budgets``: one :meth:`~ngvu_torch.micro.transport.OxygenTransport.budget` per record."""
+    ``budgets``: one :meth:`~ngvu_torch.micro.transport.OxygenTransport.budget` per record; ``converged`` [B]:
+    the member's oxygen solves converged (else status ``solver_failure``)."""
     zyx = ("z", "y", "x")
     b = radii.shape[0]
     tdims, tshape = ((), ()) if times is None else (("time",), (len(times),))
@@ -224,7 +225,8 @@ def _dataset(net, grid, flow, sol, radii, po2_v, po2_t, times, budgets, inside, 
     }
     if times is not None:
         coords["time"] = ("time", times, {"units": "s"})
-    return dataset(v, status=torch.where(finite, status.OK, status.NONFINITE), coords=coords)
+    code = torch.where(converged.cpu(), status.OK, status.SOLVER_FAILURE)
+    return dataset(v, status=torch.where(finite.cpu(), code, status.NONFINITE), coords=coords)
 
 
 def _roles(net, bc) -> np.ndarray:

@@ -168,15 +168,16 @@ class CapillaryDriver(DriverBase):
         q0 = self._q0(request.inputs.get("q0"), flow)
         sol = flow.solve(radii, q0=q0)
         oxygen = OxygenTransport(flow, OxygenParams.from_params(params, o["oxygen_preset"], hill=o["hill"]))
-        c = self._steady(oxygen, radii, q0, sol)
-        code = torch.zeros(request.members, dtype=torch.int8, device=radii.device)
+        c, converged = self._steady(oxygen, radii, q0, sol)
+        code = torch.where(converged, st.OK, st.SOLVER_FAILURE).to(torch.int8)
         state = CapillaryState(flow, oxygen, radii, q0, sol, c, code, o["oxygen_dt_s"])
         self._flag_nonfinite(state)
         return state
 
     @staticmethod
-    def _steady(oxygen: OxygenTransport, radii, q0, sol: FlowSolution) -> torch.Tensor:
-        """The steady oxygen ``c`` ``[B, n]`` of every member, solved once per distinct pair of radii and root flow
+    def _steady(oxygen: OxygenTransport, radii, q0, sol: FlowSolution) -> tuple[torch.Tensor, torch.Tensor]:
+        """The steady oxygen ``c`` ``[B, n]`` of every member and whether its solve converged ``[B]``, solved once
+        per distinct pair of radii and root flow
         (the members of an ensemble that varies only random streams start alike). A member's solve does not
         depend on the other members (member-exact algebra, per-member Newton), so this is bitwise the solve of
         the whole batch."""
@@ -186,11 +187,12 @@ class CapillaryDriver(DriverBase):
             radii, sol = radii[first], sol.members(first)
         start = oxygen.steady(sol, radii)
         c = torch.cat([start.po2_vessel, start.po2_tissue], dim=1)
-        return c[inverse] if alike else c
+        return (c[inverse], start.converged[inverse]) if alike else (c, start.converged)
 
     def advance(self, state: CapillaryState, duration_s: float, inputs=None) -> CapillaryState:
         """``duration_s`` (whole oxygen steps) with ``inputs['radius_um']`` held: flow at those radii,
-        then implicit-Euler oxygen steps from the current pO2."""
+        then implicit-Euler oxygen steps from the current pO2. A member whose oxygen solve fails gets
+        ``SOLVER_FAILURE`` and keeps its state from then on; members with a fatal status are not solved."""
         k = round(duration_s / state.dt_s)
         if k < 1 or abs(k * state.dt_s - duration_s) > 1e-9 * max(1.0, duration_s):
             raise ConfigError(f"duration_s = {duration_s!r}: allowed: a positive multiple of the oxygen step "
@@ -199,8 +201,10 @@ class CapillaryDriver(DriverBase):
             self.set_inputs(state, inputs)
         n1 = state.flow.n1
         start = OxygenState(state.c[:, :n1], state.c[:, n1:], 0, 0)
-        _, c = state.oxygen.transient(state.sol, state.radii, duration_s, state.dt_s, record_every=k, start=start)
+        _, c, converged = state.oxygen.transient(state.sol, state.radii, duration_s, state.dt_s, record_every=k,
+                                                 start=start, live=~st.fatal(state.code))
         state.c, state.steps = c[-1], state.steps + k
+        state.code = st.merge(state.code, torch.where(converged, st.OK, st.SOLVER_FAILURE).to(torch.int8))
         self._flag_nonfinite(state)
         return state
 

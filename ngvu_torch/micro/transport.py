@@ -133,6 +133,7 @@ class OxygenState:
     po2_tissue: torch.Tensor  # [B, n_cells] Pa
     newton_iterations: int
     krylov_iterations: int
+    converged: torch.Tensor | None = None  # [B] bool: the member's Newton solves converged (None: not solved)
 
 
 class OxygenTransport:
@@ -264,9 +265,14 @@ class OxygenTransport:
         jac.index_add_(1, self._inv_vdiag, vdiag).index_add_(1, self._inv_tdiag, tdiag)
         return BatchedMatrix(self.pattern, jac), tdiag + ops.tissue_exchange
 
-    def _newton(self, c, ops, step=None, rtol=1e-11, max_newton=60):
+    def _newton(self, c, ops, step=None, rtol=1e-11, max_newton=60, live=None):
         """Damped inexact Newton: per member the step is halved until the weighted residual decreases;
-        pO2 is kept in [0, inlet value] (maximum principle of the continuous problem).
+        pO2 is kept in [0, inlet value] (maximum principle of the continuous problem). Returns the iterate,
+        the Newton and Krylov iterations and ``converged`` [B] (bool): a member whose residual turns non-finite,
+        or that has not converged after ``max_newton`` iterations, stops there with ``converged`` False and
+        keeps its last iterate, so that the rest of the batch goes on (the drivers give it the status
+        ``SOLVER_FAILURE``); members with ``live`` False ([B] bool, e.g. frozen by an earlier failure) are not
+        solved, keep ``c`` and have ``converged`` False.
 
         Each Newton system is solved only as far as the next step needs (Eisenstat & Walker 1996, choice 2):
         BiCGSTAB stops at the relative residual eta_k = GAMMA (|F_k| / |F_(k-1)|)^2, safeguarded by
@@ -281,11 +287,15 @@ class OxygenTransport:
         lo, hi = 0.0, self.p.po2_inlet
         weight = None  # fixed for the whole solve so that the merit function is one function
         res = self.residual(c, ops, step)
-        live = torch.ones(c.shape[0], dtype=torch.bool, device=c.device)
+        solved = torch.ones(c.shape[0], dtype=torch.bool, device=c.device) if live is None else live
+        failed = solved & ~torch.isfinite(res).all(dim=1)
+        live = solved & ~failed
         floor = max(1e-3 * rtol, 1e-13)
         eta = torch.full((c.shape[0], 1), ETA_MAX, dtype=c.dtype, device=c.device)
         last = torch.full((c.shape[0],), math.inf, dtype=c.dtype, device=c.device)  # d_(k-1)
-        for it in range(1, max_newton + 1):
+        it = 0
+        while bool(live.any()) and it < max_newton:
+            it += 1
             jac, tdiag = self.jacobian(c, ops, step)
             pre = BlockJacobi.build(jac, self.n1, self.tissue_inverse, tdiag)
             if weight is None:
@@ -308,23 +318,24 @@ class OxygenTransport:
             c, res = torch.where(live[:, None], trial, c), torch.where(live[:, None], r_new, res)
             theta = change / last
             estimate = torch.where((lam == 1) & (theta < 1) & last.isfinite(), theta / (1 - theta) * change, math.inf)
-            live = live & ~((change < rtol) | (estimate < rtol))
-            if not bool(live.any()):
-                return c, it, krylov
+            broken = live & ~torch.isfinite(r_new).all(dim=1)
+            failed = failed | broken
+            live = live & ~((change < rtol) | (estimate < rtol) | broken)
             last = torch.where(lam == 1, change, math.inf)
             ratio = (merit_new / merit.where(merit > 0, 1.0))[:, None]
             safeguard = GAMMA * eta**2
             eta = torch.where(safeguard > 0.1, torch.maximum(GAMMA * ratio**2, safeguard), GAMMA * ratio**2)
             eta = eta.clamp_max(ETA_MAX)
-        raise RuntimeError(f"oxygen Newton solve did not converge in {max_newton} iterations")
+        return c, it, krylov, solved & ~(failed | live)
 
     def time_terms(self, c, ops: "_Operators", dt: float) -> "_Step":
         """Old contents of an implicit-Euler step of length ``dt`` from the state ``c`` [B, n]."""
         return _Step(dt, self._vessel_content(ops, c[:, : self.n1])[0], c[:, self.n1:])
 
-    def step(self, c, ops, dt: float, rtol: float = 1e-10):
-        """One implicit-Euler step: (new state, Newton iterations, Krylov iterations)."""
-        return self._newton(c, ops, self.time_terms(c, ops, dt), rtol=rtol)
+    def step(self, c, ops, dt: float, rtol: float = 1e-10, live=None):
+        """One implicit-Euler step: (new state, Newton iterations, Krylov iterations, converged [B]; ``live`` as
+        :meth:`_newton`)."""
+        return self._newton(c, ops, self.time_terms(c, ops, dt), rtol=rtol, live=live)
 
     def steady(self, sol, radii: torch.Tensor, rtol: float = 1e-11) -> OxygenState:
         """Steady pO2 for the flows of ``sol``.
@@ -332,22 +343,26 @@ class OxygenTransport:
         Without haemoglobin: Newton from zero (a sub-solution; the uptake is concave). With the
         S-shaped Hill content plain Newton can cycle, so pseudo-transient continuation is used:
         implicit Euler steps with dt doubling from 0.1 s to 1e6 s, then Newton on the steady problem.
+        A member whose solve fails (:meth:`_newton`) stops there: ``converged`` False.
         """
         radii = self.flow.check_radii(radii)
         ops = self.operators(sol, radii)
         c = radii.new_zeros(radii.shape[0], self.n)
         its = krylov = 0
+        ok = torch.ones(radii.shape[0], dtype=torch.bool, device=radii.device)
         if self.p.hill:
             for dt in 0.1 * 2.0 ** np.arange(24):
-                c, it, kr = self.step(c, ops, float(dt), rtol=1e-6)
+                c, it, kr, ok = self.step(c, ops, float(dt), rtol=1e-6, live=ok)
                 its, krylov = its + it, krylov + kr
-        c, it, kr = self._newton(c, ops, rtol=rtol)
-        return OxygenState(c[:, : self.n1], c[:, self.n1:], its + it, krylov + kr)
+        c, it, kr, ok = self._newton(c, ops, rtol=rtol, live=ok)
+        return OxygenState(c[:, : self.n1], c[:, self.n1:], its + it, krylov + kr, ok)
 
     def transient(self, sol, radii: torch.Tensor, duration: float, dt: float = 0.1,
                   record_every: int = 1, start: OxygenState | None = None, progress: bool = False,
-                  rtol: float = 1e-10):
-        """Implicit Euler from ``start`` (zero pO2 by default); returns times and [T, B, n] states."""
+                  rtol: float = 1e-10, live=None):
+        """Implicit Euler from ``start`` (zero pO2 by default); returns times, [T, B, n] states and ``converged``
+        [B] (bool): a member whose step fails stops there (keeps that state; :meth:`_newton`), as do members with
+        ``live`` [B] False from the start; both have ``converged`` False."""
         if not (dt > 0 and duration >= dt):
             raise ConfigError(f"--duration {duration} / dt {dt}: need dt > 0 and duration >= dt")
         radii = self.flow.check_radii(radii)
@@ -356,12 +371,13 @@ class OxygenTransport:
              else torch.cat([start.po2_vessel, start.po2_tissue], dim=1))
         steps = int(round(duration / dt))
         times, states = [], []
+        ok = torch.ones(c.shape[0], dtype=torch.bool, device=c.device) if live is None else live
         for k in tqdm(range(1, steps + 1), desc="oxygen", disable=not progress):
-            c, _, _ = self.step(c, ops, dt, rtol=rtol)
+            c, _, _, ok = self.step(c, ops, dt, rtol=rtol, live=ok)
             if k % record_every == 0 or k == steps:
                 times.append(k * dt)
                 states.append(c)
-        return np.array(times), torch.stack(states)
+        return np.array(times), torch.stack(states), ok
 
     def budget(self, c: torch.Tensor, ops: "_Operators", old: torch.Tensor | None = None,
                dt: float | None = None) -> dict[str, torch.Tensor]:
