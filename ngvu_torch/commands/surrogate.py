@@ -52,7 +52,7 @@ def add_arguments(p) -> None:
     t.add_argument("--out", required=True, metavar="MODEL.pt", help="checkpoint to write")
     t.add_argument("--pca", type=int, help="reduce the targets to this many principal components (train split)")
     t.add_argument("--hidden", default="64,64", help="hidden layer widths (default 64,64)")
-    t.add_argument("--ensemble", type=int, default=1, help="networks in the deep ensemble (default 1)")
+    t.add_argument("--ensemble", type=int, default=5, help="networks in the deep ensemble (default 5)")
     t.add_argument("--epochs", type=int, default=1000, help="largest number of epochs (default 1000)")
     t.add_argument("--patience", type=int, default=100, help="early-stopping patience in epochs (default 100)")
     t.add_argument("--lr", type=float, default=3e-3, help="Adam learning rate (default 3e-3)")

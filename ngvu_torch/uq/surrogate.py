@@ -7,9 +7,10 @@ output. The network maps the encoded inputs x = 2 F(theta) - 1 (:mod:`.dataset`)
 SiLU layers to (mu, log(1 + exp(s)) + 1e-6 = sigma^2). Training (Nix & Weigend 1994; Lakshminarayanan
 et al. 2017 for the ensemble): ``warmup`` epochs of mean-squared error on mu, then
 ``torch.nn.GaussianNLLLoss``; Adam (``torch.optim``); early stopping on the validation NLL with
-``patience`` epochs; the best state is kept. ``ensemble = M`` trains M networks from different
+``patience`` epochs; the best state is kept. ``ensemble = M`` (default 5) trains M networks from different
 initialisations and predicts their Gaussian mixture (mean of the means; mean of the variances plus
-the variance of the means).
+the variance of the means): on the small, noisy unit designs one network fits part of the noise, and the
+ensemble's mean is closer to the conditional mean (docs/uq.md).
 
 A checkpoint (:func:`Surrogate.save`, read with ``torch.load(weights_only=True)``) carries the
 architecture, the weights, the normalisation, the input names, units, distributions and ranges,
@@ -38,7 +39,7 @@ class TrainConfig:
     """Architecture and optimiser settings (every field checked by :meth:`check`)."""
 
     hidden: tuple[int, ...] = (64, 64)
-    ensemble: int = 1
+    ensemble: int = 5  # deep ensemble (docs/uq.md: 5 networks against 1 on two unit stores)
     lr: float = 3e-3
     weight_decay: float = 1e-6
     batch_size: int = 64
