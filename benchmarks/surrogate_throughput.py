@@ -74,6 +74,7 @@ def main() -> None:
         ratio = r["r2"] / r["achievable_r2"] if r["achievable_r2"] > 0 else float("nan")
         print(f"{k:14s} {r['n']:4d} {r['r2']:7.3f} {r['achievable_r2']:10.3f} {ratio:6.3f} {r['coverage90']:6.3f}")
     out = Path(__file__).parent / "results" / "surrogate_throughput.json"
+    out.parent.mkdir(parents=True, exist_ok=True)  # the store may live elsewhere (--store)
     out.write_text(json.dumps({"benchmark": "surrogate_throughput", **row, "torch": torch.__version__,
                                "ngvu_torch": __version__, "threads": torch.get_num_threads(),
                                "cpu": platform.processor() or platform.machine()}, indent=2, default=str))
