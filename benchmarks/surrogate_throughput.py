@@ -69,10 +69,11 @@ def main() -> None:
     print(f"surrogate: training {report['train_s']:.1f} s on {report['members']['train']} members; "
           f"{row['surrogate_samples_per_s']:.3g} samples/s"
           + (f" ({row['surrogate_samples_per_s'] / sim:.2g}x the simulator)" if sim else ""))
-    print(f"{'test output':14s} {'n':>4s} {'R2':>7s} {'achievable':>10s} {'ratio':>6s} {'cov90':>6s}")
+    print(f"{'test output':14s} {'n':>4s} {'R2':>7s} {'achievable':>10s} {'ratio':>6s} {'cov90':>6s} {'linear R2':>9s}")
     for k, r in results.items():
         ratio = r["r2"] / r["achievable_r2"] if r["achievable_r2"] > 0 else float("nan")
-        print(f"{k:14s} {r['n']:4d} {r['r2']:7.3f} {r['achievable_r2']:10.3f} {ratio:6.3f} {r['coverage90']:6.3f}")
+        print(f"{k:14s} {r['n']:4d} {r['r2']:7.3f} {r['achievable_r2']:10.3f} {ratio:6.3f} {r['coverage90']:6.3f} "
+              f"{r['linear_r2']:9.3f}")
     out = Path(__file__).parent / "results" / "surrogate_throughput.json"
     out.parent.mkdir(parents=True, exist_ok=True)  # the store may live elsewhere (--store)
     out.write_text(json.dumps({"benchmark": "surrogate_throughput", **row, "torch": torch.__version__,

@@ -26,7 +26,7 @@ from ngvu_torch.params import loader
 from ngvu_torch.uq.dataset import EnsembleDataset, split_of
 from ngvu_torch.uq.evaluation import evaluate
 from ngvu_torch.uq.sensitivity import surrogate_sobol
-from ngvu_torch.uq.surrogate import Surrogate, TrainConfig
+from ngvu_torch.uq.surrogate import Surrogate, TrainConfig, _least_squares
 
 PARAMS = [("x1", 0.0, [-4.0, 4.0]), ("x2", 0.0, [-4.0, 4.0]), ("x3", 0.0, [-4.0, 4.0]), ("kind", 0.0, [0.0, 1.0])]
 FN_TOML = '[meta]\nsubmodel = "fn"\nunits = "1"\ndescription = "test functions"\n' + "".join(
@@ -115,6 +115,21 @@ def test_dataset_equals_the_store_and_the_split_is_stable(fn):
     assert list(split_of(np.arange(6), 2)) == list(split_of(np.arange(6), 2))
 
 
+def test_least_squares_baseline_recovers_a_plane_in_any_batching():
+    """The baseline's normal equations, accumulated over batches, give the plane's coefficients (two outputs,
+    one of them rank-deficient in x3 = x1), the same for one batch or five."""
+    rng = np.random.default_rng(0)
+    x = torch.as_tensor(rng.uniform(-1, 1, (500, 3)))
+    x[:, 2] = x[:, 0]
+    y = torch.stack([1.0 + 2.0 * x[:, 0] - 3.0 * x[:, 1], -0.5 + 0.25 * x[:, 1]], dim=1)
+    one = _least_squares([(x, y)])
+    five = _least_squares(zip(x.split(100), y.split(100)))
+    torch.testing.assert_close(one, five, rtol=0, atol=1e-12)
+    a = torch.cat([torch.ones(500, 1, dtype=torch.float64), x], dim=1)
+    torch.testing.assert_close(a @ one, y, rtol=0, atol=1e-12)
+    assert float(one[1, 0]) == pytest.approx(float(one[3, 0]), abs=1e-12)  # minimum norm: x1 and x3 share 2.0
+
+
 def test_surrogate_recovers_a_known_mean_and_noise(fn):
     train = make_store(fn, "train", members=3000, seed=11)
     sur, report = Surrogate.train(train, ["y_final"], config=TrainConfig(hidden=(64, 64), max_epochs=400,
@@ -129,6 +144,10 @@ def test_surrogate_recovers_a_known_mean_and_noise(fn):
     assert np.abs(sd[:, 0] / true_sd - 1).mean() < 0.2
     fresh = make_store(fn, "fresh", members=1000, seed=12, sampler="montecarlo")  # held out: another seed, sampler
     results, _ = evaluate(sur, fresh)
+    # the least-squares plane cannot follow the curvature of sin(pi x1 / 2) + x2^2 / 2: the network leaves less
+    # than half of its unexplained variance (measured 0.021 against 0.075; the noise alone leaves about 0.02)
+    r = results["y_final"]
+    assert 1.0 - r["r2"] < 0.5 * (1.0 - r["linear_r2"]) and r["linear_r2"] > 0.5, r
     assert 0.85 <= results["y_final"]["coverage90"] <= 0.95 and 0.4 <= results["y_final"]["coverage50"] <= 0.6
 
 
@@ -159,7 +178,7 @@ def test_checkpoint_loads_in_a_fresh_process_with_bitwise_predictions_and_cli(fn
     assert hexes == [mean.tobytes().hex(), sd.tobytes().hex()]
     assert main(["surrogate", "eval", str(out), store, "--json", str(fn / "m.json"), "--plots", str(fn / "m")]) == 0
     res = json.loads((fn / "m.json").read_text())
-    assert set(res["y_final"]) >= {"r2", "nrmse", "achievable_r2", "coverage50", "coverage90"}
+    assert set(res["y_final"]) >= {"r2", "nrmse", "achievable_r2", "coverage50", "coverage90", "linear_r2"}
     assert res["y_final"]["achievable_r2"] > 0.8  # the noise floor from the 3 replicates per point
     assert (fn / "m.parity.png").stat().st_size > 10_000 and (fn / "m.coverage.png").stat().st_size > 10_000
     assert main(["surrogate", "predict", str(out), "--set", "fn.x1=0.1", "--set", "fn.x2=-0.3"]) == 0

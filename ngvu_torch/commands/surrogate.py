@@ -107,10 +107,10 @@ def _eval(args) -> int:
     sur = Surrogate.load(_model_path(args.model, must_exist=True))
     results, data = evaluate(sur, args.store, None if args.split == "all" else args.split, args.allow_incomplete)
     print(f"{'output':24s} {'n':>5s} {'R2':>8s} {'NRMSE':>8s} {'noise sd':>10s} {'achiev. R2':>10s} "
-          f"{'cov50':>6s} {'cov90':>6s}")
+          f"{'cov50':>6s} {'cov90':>6s} {'linear R2':>9s}")
     for lab, r in results.items():
         print(f"{lab:24s} {r['n']:5d} {r['r2']:8.4f} {r['nrmse']:8.4f} {r['noise_sd']:10.4g} "
-              f"{r['achievable_r2']:10.4f} {r['coverage50']:6.3f} {r['coverage90']:6.3f}")
+              f"{r['achievable_r2']:10.4f} {r['coverage50']:6.3f} {r['coverage90']:6.3f} {r['linear_r2']:9.4f}")
     if args.json:
         Path(args.json).write_text(json.dumps(
             {k: {m: (None if isinstance(v, float) and not math.isfinite(v) else v) for m, v in r.items()}

@@ -8,7 +8,10 @@ Per output j, with members' values y_i, predicted means mu_i and standard deviat
     (sum over points of sum_r (y_pr - ybar_p)^2 / sum over points of (K_p - 1)); even the exact
     conditional mean E[y | theta] leaves it, so the achievable R^2 is 1 - sigma_n^2 / Var(y);
   * the coverage of the central 50 % and 90 % predictive intervals, mu +- z s with z the standard
-    normal quantiles 0.674 and 1.645: the fraction of members inside (calibrated: 0.5 and 0.9).
+    normal quantiles 0.674 and 1.645: the fraction of members inside (calibrated: 0.5 and 0.9);
+  * ``linear_r2``: the R^2 of the surrogate's least-squares baseline (:meth:`Surrogate.predict_linear
+    <ngvu_torch.uq.surrogate.Surrogate.predict_linear>`, the plane fitted on the same training members), the
+    figure the network has to beat to be worth it (NaN for a checkpoint without it).
 """
 
 from __future__ import annotations
@@ -42,19 +45,22 @@ def coverage(y, mu, sd, level: float) -> np.ndarray:
     return (np.abs(y - mu) <= z * sd).mean(axis=0)
 
 
-def metrics(y: np.ndarray, mu: np.ndarray, sd: np.ndarray, point: np.ndarray, labels) -> dict:
+def metrics(y: np.ndarray, mu: np.ndarray, sd: np.ndarray, point: np.ndarray, labels,
+            mu_linear: np.ndarray | None = None) -> dict:
     """The contract of ``--json``: per label ``r2``, ``nrmse``, ``achievable_r2``, ``coverage50``,
-    ``coverage90`` (and ``noise_sd``, ``n``)."""
+    ``coverage90`` (and ``noise_sd``, ``n``, ``linear_r2``: the R2 of the baseline's means ``mu_linear``)."""
     var = y.var(axis=0)
     floor = noise_floor(y, point)
     r2 = 1.0 - ((y - mu) ** 2).mean(0) / np.where(var > 0, var, np.nan)
+    r2_linear = (np.full(y.shape[1], np.nan) if mu_linear is None
+                 else 1.0 - ((y - mu_linear) ** 2).mean(0) / np.where(var > 0, var, np.nan))
     span = y.max(0) - y.min(0)
     nrmse = np.sqrt(((y - mu) ** 2).mean(0)) / np.where(span > 0, span, np.nan)
     achievable = 1.0 - floor / np.where(var > 0, var, np.nan)
     c50, c90 = coverage(y, mu, sd, 0.5), coverage(y, mu, sd, 0.9)
     return {lab: {"r2": float(r2[j]), "nrmse": float(nrmse[j]), "achievable_r2": float(achievable[j]),
                   "coverage50": float(c50[j]), "coverage90": float(c90[j]), "noise_sd": float(np.sqrt(floor[j])),
-                  "n": int(len(y))} for j, lab in enumerate(labels)}
+                  "n": int(len(y)), "linear_r2": float(r2_linear[j])} for j, lab in enumerate(labels)}
 
 
 def evaluate(surrogate, store, split: str | None = None, allow_incomplete: bool = False) -> tuple[dict, dict]:
@@ -75,7 +81,7 @@ def evaluate(surrogate, store, split: str | None = None, allow_incomplete: bool 
     point = ids // int(ds.attrs.get("replicates", 1))
     data = {"y": y, "mu": mu, "sd": sd, "theta": theta, "units": surrogate.meta["target_units"],
             "excluded": d.excluded}
-    return metrics(y, mu, sd, point, surrogate.labels), data
+    return metrics(y, mu, sd, point, surrogate.labels, surrogate.predict_linear(theta)), data
 
 
 def check_compatible(meta: dict, ds, where: str) -> None:

@@ -12,9 +12,14 @@ initialisations and predicts their Gaussian mixture (mean of the means; mean of 
 the variance of the means): on the small, noisy unit designs one network fits part of the noise, and the
 ensemble's mean is closer to the conditional mean (docs/uq.md).
 
+Beside the networks, training fits the ordinary least-squares plane of the standardised targets in the
+encoded inputs on the same training members (``linear``: coefficients ``[1 + d, k]``, from the accumulated normal
+equations, so a store read by chunk fits it too); :meth:`Surrogate.predict_linear` evaluates it, and the evaluation
+reports its R2 beside the network's as the baseline that a surrogate of a small, noisy design should beat.
+
 A checkpoint (:func:`Surrogate.save`, read with ``torch.load(weights_only=True)``) carries the
-architecture, the weights, the normalisation, the input names, units, distributions and ranges,
-the targets, the store's spec and spec hash, and the package versions.
+architecture, the weights, the linear baseline, the normalisation, the input names, units, distributions and
+ranges, the targets, the store's spec and spec hash, and the package versions.
 """
 
 from __future__ import annotations
@@ -91,6 +96,18 @@ def _batches(x: torch.Tensor, y: torch.Tensor, size: int, gen: torch.Generator):
         yield x[j], y[j]
 
 
+def _least_squares(batches) -> torch.Tensor:
+    """Coefficients ``[1 + d, k]`` (float64) of the least-squares plane y = [1, x] c over the ``(x, y)`` batches
+    (normal equations accumulated batch by batch, solved by ``lstsq`` so that a rank-deficient design still has
+    its minimum-norm solution)."""
+    gram = rhs = None
+    for xb, yb in batches:
+        a = torch.cat([torch.ones(len(xb), 1, dtype=torch.float64), xb.double().cpu()], dim=1)
+        g, r = a.T @ a, a.T @ yb.double().cpu()
+        gram, rhs = (g, r) if gram is None else (gram + g, rhs + r)
+    return torch.linalg.lstsq(gram, rhs, driver="gelsd").solution
+
+
 def _fit_one(net, train, val, cfg: TrainConfig, gen, bar=None) -> tuple[float, int]:
     """Train ``net`` in place; ``train()`` yields batches per epoch, ``val`` is (x, y). Returns the best
     validation NLL and its epoch."""
@@ -135,6 +152,7 @@ class Surrogate:
         self._mean, self._std = np.asarray(n["mean"]), np.asarray(n["std"])
         self._raw_mean, self._raw_std = np.asarray(n["raw_mean"]), np.asarray(n["raw_std"])
         self._basis = None if n["basis"] is None else np.asarray(n["basis"])
+        self._linear = None if meta.get("linear") is None else np.asarray(meta["linear"])  # older checkpoints: none
 
     # ---- training ------------------------------------------------------------------------------
     @classmethod
@@ -164,6 +182,7 @@ class Surrogate:
 
             def train_batches():
                 return ((xb.to(dev), yb.to(dev)) for xb, yb in loader)
+        linear = _least_squares([(xt, yt)] if len(tr) <= IN_MEMORY_MEMBERS else train_batches())
         nets, fits = [], []
         with tqdm(total=cfg.max_epochs * cfg.ensemble, desc="surrogate epochs", unit="epoch",
                   disable=not progress, leave=False) as bar:
@@ -175,7 +194,7 @@ class Surrogate:
         meta = {
             "format": FORMAT, "config": {**asdict(cfg), "hidden": list(cfg.hidden)}, "targets": list(tr.layout.names),
             "labels": list(tr.layout.labels), "target_units": dict(tr.layout.units),
-            "normalisation": tr.normalisation, "pca": pca, "fractions": list(fr),
+            "normalisation": tr.normalisation, "pca": pca, "fractions": list(fr), "linear": linear.tolist(),
             "inputs": {k: list(v) for k, v in asdict(tr.inputs).items()},
             "spec": tr.spec, "spec_hash": tr.ds.attrs.get("spec_hash"), "versions": _versions(),
             "n_inputs": tr.n_inputs, "n_outputs": tr.n_outputs,
@@ -215,7 +234,19 @@ class Surrogate:
 
     def predict(self, theta) -> tuple[np.ndarray, np.ndarray]:
         """``theta``: ``[n, d]`` values or ``{name: values}`` -> (mean, std) ``[n, n_labels]``, target units."""
-        m, v = self.predict_standardised(theta)
+        return self._in_target_units(*self.predict_standardised(theta))
+
+    def predict_linear(self, theta) -> np.ndarray | None:
+        """The least-squares baseline's mean ``[n, n_labels]`` (target units) at ``theta``; None for a checkpoint
+        without it."""
+        if self._linear is None:
+            return None
+        x = self.inputs.encode(self._theta(theta))
+        m = np.concatenate([np.ones((len(x), 1)), x], axis=1) @ self._linear
+        return self._in_target_units(m, np.zeros_like(m))[0]
+
+    def _in_target_units(self, m: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and standard deviation in the targets' units from the standardised (projected) mean and variance."""
         c, vc = m * self._std + self._mean, v * self._std**2
         if self._basis is None:
             return c, np.sqrt(vc)
