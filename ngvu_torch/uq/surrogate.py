@@ -182,7 +182,9 @@ class Surrogate:
 
             def train_batches():
                 return ((xb.to(dev), yb.to(dev)) for xb, yb in loader)
-        linear = _least_squares([(xt, yt)] if len(tr) <= IN_MEMORY_MEMBERS else train_batches())
+        # the baseline from the training members in store order (on the host; the shuffling generator is not used)
+        linear = _least_squares([(xt, yt)] if len(tr) <= IN_MEMORY_MEMBERS
+                                else torch.utils.data.DataLoader(tr, batch_size=cfg.batch_size))
         nets, fits = [], []
         with tqdm(total=cfg.max_epochs * cfg.ensemble, desc="surrogate epochs", unit="epoch",
                   disable=not progress, leave=False) as bar:
