@@ -62,6 +62,7 @@ BAD = [
     # (replace this, by that, message fragments)
     ('seed = 3', 'seed = 3\nsede = 4', ["spec.toml", "unknown key 'sede'", "4"]),
     ('dt_ms = 20.0', 'dt_ms = 20.0\nevery = 2', ["[record]", "unknown key 'every'"]),
+    ('dt_ms = 20.0', 'dt_ms = 2.5', ["[record] dt_ms = 2.5", "multiple of the step 1 ms"]),
     ('model = "toy"', 'model = "nope"', ["model", "unknown model 'nope'", "toy"]),
     ('[params."toy.k"]', '[params."toy.kx"]', ["[params.'toy.kx']", "unknown parameter 'toy.kx'", "toy.k"]),
     ('low = 1.0', 'low = 6.0', ["[params.'toy.k']", "low = 6.0", "below high = 5.0"]),

@@ -32,6 +32,9 @@ class ToyModel(models.DriverBase):
                  "up": ("1", "upward crossings of mu per record interval")}
     inputs = {"radius_um": models.Observable("um", "unused")}
 
+    def grain_ms(self, params, request):
+        return request.dt_ms or 1.0  # its Euler step (ms)
+
     def run(self, params, request):
         m, u = request.member_ids.numel(), request.n_units
         kw = {"dtype": request.dtype, "device": request.device}

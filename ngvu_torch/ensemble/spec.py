@@ -59,7 +59,7 @@ from ..outputs import check_out_path
 from ..params import load_params
 from ..params.loader import ParamSet
 from .qoi import QoI, parse_qoi
-from ..simulation import record_times, resolve_compile
+from ..simulation import record_grid, record_times, resolve_compile
 from .sampling import SAMPLERS, Distribution, parse_distribution
 
 _TOP = {"model", "preset", "duration_s", "dt_ms", "n_units", "members", "seed", "chunk_size", "device",
@@ -340,6 +340,10 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
     compile = compile if compile is not None else _get(doc, "compile", (str, bool), w, "auto")
     probe = RunRequest(member_ids=torch.arange(1), n_units=n_units, duration_s=duration, record=(),
                        record_dt_ms=record_dt, seed=seed, dt_ms=dt_ms, options=options)
+    try:  # the record grid against the model's step or coupling interval, before any member runs
+        record_grid(duration, record_dt, model.grain_ms(params, probe), getattr(model, "grain_name", "the step"))
+    except ConfigError as e:
+        raise ConfigError(f"{w}: [record] dt_ms = {record_dt!r}: {e}") from None
     try:
         compile = resolve_compile(compile, model, params, probe)
     except ConfigError as e:
