@@ -52,6 +52,7 @@ t_peak = { kind = "time_of_max", variable = "x" }
 rise = { kind = "dilation_percent", variable = "x2", window_s = [0.2, 0.3], baseline_s = [0.05, 0.1] }
 sd_x = { kind = "std", variable = "x" }
 crossings = { kind = "event_rate", variable = "up" }
+region = { kind = "change", variable = "x", per = "member", select = [2, 0], window_s = [0.2, 0.3], baseline_s = [0.05, 0.1] }
 """
 
 
@@ -104,6 +105,11 @@ def test_layout_metadata_and_qois(toy):
     x2 = x**2
     b, p = (t >= 0.05 - 1e-12) & (t <= 0.1 + 1e-12), (t >= 0.2 - 1e-12) & (t <= 0.3 + 1e-12)
     np.testing.assert_allclose(ds.rise.values[~big], 100 * (x2[..., p].max(-1) / x2[..., b].mean(-1) - 1), rtol=1e-10)
+    region = x[:, [2, 0]]  # a region's response: the mean change over the selected units only
+    np.testing.assert_allclose(ds.region.values[~big], (region[..., p].mean(-1) - region[..., b].mean(-1)).mean(-1),
+                               rtol=1e-12)
+    assert ds.region.dims == ("member",) and ds.region.attrs["units"] == "uM"
+    assert json.loads(ds.region.attrs["qoi"])["select"] == [2, 0]
     # crossings of mu counted by the model every step: at least those visible on the record grid
     mu = ds.unit_sample.values[~big, :, 0]
     seen = ((x[..., :-1] < mu[..., None]) & (x[..., 1:] >= mu[..., None])).sum(-1)

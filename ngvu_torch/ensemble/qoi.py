@@ -2,7 +2,9 @@
 
 A QoI reads one recorded variable x(t_k) ``[members, n_units, n_time]`` over the records whose time
 lies in a window [t0, t1] (default: the whole run) and gives one value per unit ``(member, unit)``;
-``per = "member"`` averages that over the member's units ``(member,)``. Kinds:
+``per = "member"`` averages that over the member's units ``(member,)``, or over the units listed in
+``select`` (indices on the model's unit axis, e.g. the activated segments of a coupled run: a region's
+response). Kinds:
 
 ==================  =====================================================  =============
 kind                value                                                  units
@@ -13,6 +15,7 @@ std                 population standard deviation over t                   units
 final               x at the last record time in the window                units of x
 time_of_max         time of the first maximum (time to peak)               s
 dilation_percent    100 (max_window x - mean_baseline x) / mean_baseline x  %
+change              mean_window x - mean_baseline x (flow or pO2 change)   units of x
 event_rate          sum_t x / (n dt_rec) for x = events per record interval  1/s
                     (release rate from ``release_events_glu``, ...)
 ==================  =====================================================  =============
@@ -26,8 +29,9 @@ import torch
 
 from ..errors import ConfigError
 
-KINDS = ("max", "min", "mean", "std", "final", "time_of_max", "dilation_percent", "event_rate")
-_KEYS = {"kind", "variable", "per", "window_s", "baseline_s", "long_name"}
+KINDS = ("max", "min", "mean", "std", "final", "time_of_max", "dilation_percent", "change", "event_rate")
+BASELINE_KINDS = ("dilation_percent", "change")  # kinds that compare the window with a baseline window
+_KEYS = {"kind", "variable", "per", "select", "window_s", "baseline_s", "long_name"}
 
 
 @dataclass(frozen=True)
@@ -40,17 +44,22 @@ class QoI:
     baseline_s: tuple[float, float] | None
     units: str
     long_name: str
+    select: tuple[int, ...] | None = None  # the units a per-member QoI averages over (None: all)
 
     def as_dict(self) -> dict:
-        return {"kind": self.kind, "variable": self.variable, "per": self.per,
-                "window_s": self.window_s, "baseline_s": self.baseline_s, "units": self.units}
+        out = {"kind": self.kind, "variable": self.variable, "per": self.per,
+               "window_s": self.window_s, "baseline_s": self.baseline_s, "units": self.units}
+        return out | ({"select": list(self.select)} if self.select is not None else {})
 
     def dims(self) -> tuple[str, ...]:
         return ("member", "unit") if self.per == "unit" else ("member",)
 
     def compute(self, time_s: torch.Tensor, variables: dict[str, torch.Tensor], record_dt_s: float) -> torch.Tensor:
         """The QoI of one chunk: ``[members, n_units]`` or ``[members]``."""
-        x, t = _window(variables[self.variable], time_s, self.window_s)
+        full = variables[self.variable]
+        if self.select is not None:
+            full = full[:, list(self.select)]
+        x, t = _window(full, time_s, self.window_s)
         if self.kind == "max":
             q = x.amax(dim=-1)
         elif self.kind == "min":
@@ -65,9 +74,9 @@ class QoI:
             q = t[x.argmax(dim=-1)]
         elif self.kind == "event_rate":
             q = x.sum(dim=-1) / (x.shape[-1] * record_dt_s)
-        else:  # dilation_percent
-            base = _window(variables[self.variable], time_s, self.baseline_s)[0].mean(dim=-1)
-            q = 100.0 * (x.amax(dim=-1) - base) / base
+        else:  # dilation_percent, change
+            base = _window(full, time_s, self.baseline_s)[0].mean(dim=-1)
+            q = 100.0 * (x.amax(dim=-1) - base) / base if self.kind == "dilation_percent" else x.mean(dim=-1) - base
         return q.mean(dim=1) if self.per == "member" else q
 
 
@@ -90,8 +99,8 @@ def _interval(table: dict, key: str, duration_s: float, where: str):
     return float(v[0]), float(v[1])
 
 
-def parse_qoi(name: str, table: dict, model, duration_s: float, where: str) -> QoI:
-    """Validate one ``[qoi.<name>]`` table against the model's variables."""
+def parse_qoi(name: str, table: dict, model, duration_s: float, where: str, n_units: int) -> QoI:
+    """Validate one ``[qoi.<name>]`` table against the model's variables and its ``n_units`` units."""
     extra = sorted(set(table) - _KEYS)
     if extra:
         raise ConfigError(f"{where}: unknown key {extra[0]!r}; allowed: {', '.join(sorted(_KEYS))}")
@@ -101,18 +110,28 @@ def parse_qoi(name: str, table: dict, model, duration_s: float, where: str) -> Q
     per = table.get("per", "unit")
     if per not in ("unit", "member"):
         raise ConfigError(f"{where}: per = {per!r}; allowed: unit, member")
+    select = table.get("select")
+    if select is not None:
+        ok = (isinstance(select, list) and select and all(isinstance(i, int) and not isinstance(i, bool) for i in select)
+              and len(set(select)) == len(select) and all(0 <= i < n_units for i in select))
+        if not ok:
+            raise ConfigError(f"{where}: select = {select!r}; allowed: a non-empty list of distinct unit indices in "
+                              f"0 .. {n_units - 1} (n_units = {n_units})")
+        if per != "member":
+            raise ConfigError(f"{where}: select = {select!r} needs per = 'member' (the mean over the selected units)")
+        select = tuple(select)
     window = _interval(table, "window_s", duration_s, where)
     baseline = _interval(table, "baseline_s", duration_s, where)
     variable = table.get("variable")
     if variable not in model.variables:
         raise ConfigError(f"{where}: variable = {variable!r} is not a variable of model {model.name}; "
                           f"allowed: {', '.join(model.variables)}")
-    if (kind == "dilation_percent") != (baseline is not None):
-        raise ConfigError(f"{where}: baseline_s = {table.get('baseline_s')!r}: kind = 'dilation_percent' "
-                          "needs baseline_s, other kinds take none")
+    if (kind in BASELINE_KINDS) != (baseline is not None):
+        raise ConfigError(f"{where}: baseline_s = {table.get('baseline_s')!r}: kinds {', '.join(BASELINE_KINDS)} "
+                          "need baseline_s, other kinds take none")
     vunits, vlong = model.variables[variable]
     units = {"time_of_max": "s", "dilation_percent": "%", "event_rate": "1/s"}.get(kind, vunits)
     long = f"{kind} of {vlong}"
     if per == "member":
-        long += " (mean over units)"
-    return QoI(name, kind, variable, per, window, baseline, units, table.get("long_name", long))
+        long += f" (mean over units {', '.join(map(str, select))})" if select else " (mean over units)"
+    return QoI(name, kind, variable, per, window, baseline, units, table.get("long_name", long), select)

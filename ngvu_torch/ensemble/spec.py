@@ -325,7 +325,7 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
             raise ConfigError(f"{qw}: name {name!r} is already used by a stored variable")
         if not isinstance(table, dict):
             raise ConfigError(f"{qw}: must be a table with kind = ...")
-        qois.append(parse_qoi(name, table, model, duration, qw))
+        qois.append(parse_qoi(name, table, model, duration, qw, n_units))
 
     times = record_times(duration, record_dt)
     if not times.size:
