@@ -96,8 +96,20 @@ NETWORK_VARIABLES = {
     "po2_tissue_mean": Observable("mmHg", "tissue pO2, mean over the grid cells"),
     "po2_tissue_wall": Observable("mmHg", "tissue pO2 next to the segment (averaged over its wall surface)"),
 }
+# the stimulus run against its paired control (``control = true``), per segment and member: (variable read, how)
+RESPONSES = {
+    "dilation_vs_control": ("radius", lambda s, c: 100.0 * (s / c - 1.0)),
+    "flow_increase_vs_control": ("flow", lambda s, c: 100.0 * (s.abs() / c.abs() - 1.0)),
+    "po2_change_vs_control": ("po2_tissue_wall", lambda s, c: s - c),
+}
+RESPONSE_VARIABLES = {
+    "dilation_vs_control": Observable("%", "segment dilation against the paired control, 100 (R / R_control - 1)"),
+    "flow_increase_vs_control": Observable("%", "segment flow increase against the paired control, "
+                                           "100 (|Q| / |Q_control| - 1)"),
+    "po2_change_vs_control": Observable("mmHg", "tissue pO2 next to the segment minus the paired control's"),
+}
 UNIT_ONLY = {k: v for k, v in UNIT_VARIABLES.items() if k not in NETWORK_VARIABLES}  # radius is the segment's
-VARIABLES = NETWORK_VARIABLES | UNIT_ONLY
+VARIABLES = NETWORK_VARIABLES | RESPONSE_VARIABLES | UNIT_ONLY
 DIMS = {"pressure_vessel": ("node",), "po2_tissue_slice": ("y", "x"), "pressure_tissue_slice": ("y", "x"),
         "velocity_tissue_slice": ("y", "x"), "q0": (), "po2_tissue_mean": ()}
 DEFAULT_RECORD = tuple(NETWORK_VARIABLES)
@@ -353,6 +365,9 @@ class CoupledModel(DriverBase):
         stim = parse_stimulus(o["stimulus"])
         if o["control"] and stim is None:
             raise ConfigError("options: control = true needs a stimulus (the control is the run without it)")
+        if stim is not None and o["units"] != "full":
+            raise ConfigError(f"options: stimulus with units = {o['units']!r}: the stimulus drives the units' synapses; "
+                              "allowed: units = 'full'")
         if o["vtk_dir"] is not None and not isinstance(o["vtk_dir"], str):
             raise ConfigError(f"options: vtk_dir = {o['vtk_dir']!r}; allowed: a directory path")
         out = {**o, "coupling_inputs": ci, "substeps": int(k), "calibration_feedback": int(fb), "stimulus": stim}
@@ -370,7 +385,7 @@ class CoupledModel(DriverBase):
         request = super().request(params, options=options, **kwargs)
         if request.record_dt_ms is None or kwargs.get("record_dt_ms") is None:
             request.record_dt_ms = self.grain_ms(params, request)
-        self._check(params, request)
+        self.check(params, request)
         return request
 
     def layout(self, n_units, network, inputs):
@@ -398,7 +413,7 @@ class CoupledModel(DriverBase):
         dt = o["coupling_dt_s"] if o["coupling_dt_s"] is not None else params.value("arterial.period")
         return float(dt) * 1e3
 
-    def _check(self, params, request) -> None:
+    def check(self, params, request) -> None:
         o = self.parse_options(request.options)
         grain = self.grain_ms(params, request)
         dt_ox = o["oxygen_dt_s"] * 1e3
@@ -415,6 +430,10 @@ class CoupledModel(DriverBase):
             if abs(step / g - round(step / g)) > 1e-9 or round(step / g) < 1:
                 raise ConfigError(f"options: coupling interval {grain:g} ms" + (f" / substeps {o['substeps']}"
                                   if o["pulsatile"] else "") + f" must be a multiple of {what}")
+        resp = [n for n in request.record if n in RESPONSES]
+        if resp and not o["control"]:
+            raise ConfigError(f"record: {', '.join(resp)} compare the stimulus run with its paired control; they need "
+                              "control = true (--control) and a stimulus")
         bad = [n for n in request.record if n in UNIT_ONLY and n not in _unit_kind_variables(o["units"])]
         if bad:
             raise ConfigError(f"record: {', '.join(bad)} need units = full (the synapse); with units = "
@@ -429,9 +448,12 @@ class CoupledModel(DriverBase):
         if request.dt_ms is not None and o["units"] != "full":
             raise ConfigError(f"dt_ms = {request.dt_ms!r}: only the synapse (units = full) takes a step")
 
-    def variable_dims(self, name: str) -> tuple[str, ...]:
+    def variable_dims(self, name: str, options: dict | None = None) -> tuple[str, ...]:
+        """With ``control`` (of the parsed ``options``, default the run's) every variable but the responses
+        against the control (:data:`RESPONSES`) has a ``case`` dimension first."""
+        o = options if options is not None else self._opts
         dims = self.dims.get(name, (self.axis,))
-        return (("case",) + dims) if self._opts is not None and self._opts["control"] else dims
+        return (("case",) + dims) if o is not None and o["control"] and name not in RESPONSES else dims
 
     def default_record(self, params) -> tuple[str, ...]:
         return DEFAULT_RECORD
@@ -564,7 +586,7 @@ class CoupledModel(DriverBase):
     def init(self, params, request) -> CoupledState:
         o = self.parse_options(request.options)
         self._opts = o
-        self._check(params, request)
+        self.check(params, request)
         net = self._network(request)
         if request.n_units != net.n_segments:
             raise ConfigError(f"n_units = {request.n_units!r} but the network {net.source} has {net.n_segments} "
@@ -858,7 +880,9 @@ class CoupledModel(DriverBase):
 
         base = {"flow": "flow", "wss": "wall_shear_stress", "p_transmural": "transmural_pressure",
                 "po2_vessel": "po2_segment", "po2_tissue_mean": "po2_tissue_mean"}
-        got = self.micro.observe(micro, [base[n] for n in names if n in base])
+        wanted = list(dict.fromkeys([n for n in names if n not in RESPONSES] +
+                                    [RESPONSES[n][0] for n in names if n in RESPONSES]))
+        got = self.micro.observe(micro, [base[n] for n in wanted if n in base])
         get = {
             "radius": lambda: state.radius_um,  # the units' radii (bitwise; the flow holds the last valid ones)
             "radius_mean": lambda: (state.radius_sum / state.radius_windows if state.radius_windows
@@ -877,7 +901,7 @@ class CoupledModel(DriverBase):
             unit_obs = (self.unit._observe_vascular(state.units, unit_names) if self._opts["units"] == "vascular"
                         else self._unit_obs(state, unit_names))
         out = {}
-        for n in names:
+        for n in wanted:
             if n in unit_obs:
                 x = unit_obs[n].reshape(b, -1)
             elif n in get:
@@ -885,7 +909,11 @@ class CoupledModel(DriverBase):
             else:
                 x = got[base[n]]
             out[n] = self._cases(state, x)
-        return out
+        for n in names:
+            if n in RESPONSES:  # [M, cases, segment]: the stimulus run (case 0) against its control (case 1)
+                var, how = RESPONSES[n]
+                out[n] = how(out[var][:, 0], out[var][:, 1])
+        return {n: out[n] for n in names}
 
     def _cases(self, state, x: torch.Tensor) -> torch.Tensor:
         """``[cases * M, ...]`` -> ``[M, cases, ...]`` when the control runs along."""

@@ -112,9 +112,13 @@ class DriverBase:
     input_dims: dict[str, tuple[()]] = {}  # inputs given per member (dims ()) instead of per axis entry
     grain_name = "the step"
 
-    def variable_dims(self, name: str) -> tuple[str, ...]:
-        """Dims of observable ``name`` after ``member`` (without ``time``)."""
+    def variable_dims(self, name: str, options: dict | None = None) -> tuple[str, ...]:
+        """Dims of observable ``name`` after ``member`` (without ``time``), for the parsed ``options``."""
         return self.dims.get(name, (self.axis,))
+
+    def check(self, params, request: RunRequest) -> None:
+        """Checks of ``request`` that need the model's options (a recorded variable against them, ...), made
+        before any work; none by default."""
 
     def default_record(self, params) -> tuple[str, ...]:
         return tuple(self.variables)

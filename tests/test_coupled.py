@@ -191,6 +191,34 @@ def test_seed_one_way_radii_equal_ngvu_cell(net):
     assert np.array_equal(ds.radius.values, cell.radius.values)
 
 
+def test_responses_against_the_paired_control(net):
+    """With control = true the responses are per-segment comparisons of the two cases, without a case dim (so an
+    ensemble store keeps them): dilation and flow increase in %, the wall pO2 change in mmHg; their means over
+    the activated segments are the hyperemia figure's. Without control they are refused before work."""
+    from ngvu_torch.figures import hyperemia
+
+    resp = ["dilation_vs_control", "flow_increase_vs_control", "po2_change_vs_control"]
+    ds = ngvu.simulate("coupled", preset="seed", network=net, duration_s=0.05, dt_ms=0.05, compile=False,
+                       record=["radius", "flow", "po2_tissue_wall"] + resp,
+                       options=FAST | {"coupling_dt_s": 0.05, "oxygen_dt_s": 0.05, "trace_s": 0.0, "control": True,
+                                       "stimulus": "segments=0,1;rate_hz=100;start_s=0;duration_s=0.05;amplitude=40"})
+    s, c = ds.sel(case="stimulus"), ds.sel(case="control")
+    assert all(ds[n].dims == ("member", "segment", "time") for n in resp)
+    assert ds.dilation_vs_control.attrs["units"] == "%" and ds.po2_change_vs_control.attrs["units"] == "mmHg"
+    np.testing.assert_array_equal(ds.dilation_vs_control, 100 * (s.radius / c.radius - 1))
+    np.testing.assert_array_equal(ds.flow_increase_vs_control, 100 * (abs(s.flow) / abs(c.flow) - 1))
+    np.testing.assert_array_equal(ds.po2_change_vs_control, s.po2_tissue_wall - c.po2_tissue_wall)
+    assert float(abs(ds.dilation_vs_control).max()) > 0  # the train acts within the first window
+    h, act = hyperemia(ds), ds.activated.values
+    np.testing.assert_allclose(h.dilation, ds.dilation_vs_control.isel(segment=act).mean("segment"), rtol=1e-12)
+    np.testing.assert_allclose(h.po2_change, ds.po2_change_vs_control.isel(segment=act).mean("segment"),
+                               rtol=1e-12, atol=1e-15)
+    model = get_model("coupled")
+    with pytest.raises(ConfigError, match="need control = true"):
+        model.request(load_params(model.submodels, "paper"), member_ids=torch.arange(1), duration_s=1.0, network=net,
+                      record=(resp[0],), options=FAST | {"stimulus": "segments=0"})
+
+
 def test_the_replayed_synapse_is_bitwise_the_stepped_one(net, monkeypatch):
     """Without stimulus a calibrated run replays the calibration's synapse over W (SynapseTape) instead of
     stepping the same streams again: the radii, flows, recorded synapse variables and the representative
@@ -300,7 +328,8 @@ def test_bad_options_are_refused_before_work(net):
                           ({"pulsatile": True, "substeps": 3}, "divide"), ({"noise": False, "units": "vascular"},
                                                                           "options of the NGVU unit"),
                           ({"substeps": 0}, "integer >= 1"), ({"coupling_inputs": "lagged"}, "linearized, held"),
-                          ({"coupling": "one-way", "coupling_inputs": "linearized"}, "needs coupling = 'two-way'")):
+                          ({"coupling": "one-way", "coupling_inputs": "linearized"}, "needs coupling = 'two-way'"),
+                          ({"units": "vascular", "stimulus": "segments=0"}, "drives the units' synapses")):
         with pytest.raises(ConfigError, match=word):
             _driver(net, **options)
     with pytest.raises(ConfigError, match="need units = full"):

@@ -253,10 +253,7 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
         if v not in model.variables:
             raise ConfigError(f"{w}: [record] variables: unknown variable {v!r} of model {model_name}; "
                               f"allowed: {', '.join(model.variables)}")
-        if getattr(model, "axis", None) is not None and model.variable_dims(v) != (model.axis,):
-            per_axis = [n for n in model.variables if model.variable_dims(n) == (model.axis,)]
-            raise ConfigError(f"{w}: [record] variables: {v!r} has dims {model.variable_dims(v)}; an ensemble store "
-                              f"keeps (member, {model.axis}, time) variables: {', '.join(per_axis)}")
+        _per_axis(model, v, options, f"{w}: [record] variables")
     if len(set(record)) != len(record):
         raise ConfigError(f"{w}: [record] variables = {record!r} lists a variable twice")
     if dt_ms is not None and record_dt < dt_ms:
@@ -326,6 +323,7 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
         if not isinstance(table, dict):
             raise ConfigError(f"{qw}: must be a table with kind = ...")
         qois.append(parse_qoi(name, table, model, duration, qw, n_units))
+        _per_axis(model, qois[-1].variable, options, f"{qw} variable")
 
     times = record_times(duration, record_dt)
     if not times.size:
@@ -338,12 +336,17 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
     out = out if out is not None else _get(doc, "out", str, w, f"{path.stem}.zarr")
     out = str(check_out_path(out).resolve())  # absolute: dask workers may run elsewhere
     compile = compile if compile is not None else _get(doc, "compile", (str, bool), w, "auto")
-    probe = RunRequest(member_ids=torch.arange(1), n_units=n_units, duration_s=duration, record=(),
+    read = tuple(dict.fromkeys(list(record) + [q.variable for q in qois]))  # what the model records
+    probe = RunRequest(member_ids=torch.arange(1), n_units=n_units, duration_s=duration, record=read,
                        record_dt_ms=record_dt, seed=seed, dt_ms=dt_ms, options=options)
     try:  # the record grid against the model's step or coupling interval, before any member runs
         record_grid(duration, record_dt, model.grain_ms(params, probe), getattr(model, "grain_name", "the step"))
     except ConfigError as e:
         raise ConfigError(f"{w}: [record] dt_ms = {record_dt!r}: {e}") from None
+    try:
+        model.check(params, probe)
+    except ConfigError as e:
+        raise ConfigError(f"{w}: {e}") from None
     try:
         compile = resolve_compile(compile, model, params, probe)
     except ConfigError as e:
@@ -355,6 +358,14 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
         sampler=method, scramble=scramble, second_order=second_order, params=tuple(pspecs), qois=tuple(qois),
         replicates=replicates, compile=compile, options=options, resolved_params={k: v["value"] for k, v in params.resolved().items()},
     )
+
+
+def _per_axis(model, name: str, options: dict, where: str) -> None:
+    """An ensemble store and its QoIs keep (member, axis, time) variables only (with the parsed ``options``)."""
+    if getattr(model, "axis", None) is not None and model.variable_dims(name, options) != (model.axis,):
+        per_axis = [n for n in model.variables if model.variable_dims(n, options) == (model.axis,)]
+        raise ConfigError(f"{where}: {name!r} has dims {model.variable_dims(name, options)}; an ensemble store "
+                          f"keeps (member, {model.axis}, time) variables: {', '.join(per_axis)}")
 
 
 def _inputs(table: dict, model, n_units: int, where: str) -> dict[str, tuple[float, ...]]:
