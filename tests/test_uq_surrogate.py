@@ -237,9 +237,31 @@ def test_unit_surrogate_reaches_the_achievable_r2(tmp_path):
     res, _ = evaluate(sur, spec.out, "test")
     assert res["mean_radius"]["achievable_r2"] > 0.4
     for q in ("mean_radius", "dilation"):
-        # the achievable R2 is itself estimated from the n/2 replicate pairs of the test split: its standard
-        # error is about (1 - achievable) sqrt(2 / (n/2)); the surrogate must reach 90 % of it within 2 SE
-        ach, n = res[q]["achievable_r2"], res[q]["n"]
-        se = (1.0 - ach) * math.sqrt(2.0 / (n / 2))
-        print(q, res[q], "SE of the achievable R2", se)
-        assert res[q]["r2"] >= 0.9 * ach - 2.0 * se, res[q]
+        _reaches_achievable(res, q)
+
+
+def _reaches_achievable(res: dict, q: str) -> None:
+    """Held-out R2 >= 90 % of the achievable R2 within twice the standard error of that estimate: it comes from
+    the n/2 replicate pairs of the split, so its standard error is about (1 - achievable) sqrt(2 / (n/2))."""
+    ach, n = res[q]["achievable_r2"], res[q]["n"]
+    se = (1.0 - ach) * math.sqrt(2.0 / (n / 2))
+    print(q, res[q], "SE of the achievable R2", se)
+    assert res[q]["r2"] >= 0.9 * ach - 2.0 * se, res[q]
+
+
+@pytest.mark.skipif(not __import__("os").environ.get("NGVU_LONG"), reason="the coupled hyperemia design, 64 members "
+                    "x 8 s of 50 units with their paired control (about 17 min on 2 cores); run with NGVU_LONG=1")
+def test_coupled_surrogate_learns_the_hyperemic_response(tmp_path):
+    """ensembles/surrogate_coupled.toml as shipped: the region's peak and mean dilation against the paired control
+    carry a learnable signal (achievable R2 > 0.6 on the test split) and the surrogate reaches 90 % of it
+    (measured 2026-12-24: 0.909 of 0.947 and 0.879 of 0.891; the bounds 0.81 and 0.71)."""
+    from pathlib import Path
+
+    spec = load_spec(Path(__file__).resolve().parents[1] / "ensembles" / "surrogate_coupled.toml",
+                     out=str(tmp_path / "c.zarr"))
+    run_ensemble(spec, progress=False, workers=2)
+    sur, _ = Surrogate.train(spec.out, ["peak_dilation", "mean_dilation"], fractions=(0.5, 0.15, 0.35))
+    res, _ = evaluate(sur, spec.out, "test")
+    for q in ("peak_dilation", "mean_dilation"):
+        assert res[q]["achievable_r2"] > 0.6, res[q]
+        _reaches_achievable(res, q)
