@@ -339,10 +339,11 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
     read = tuple(dict.fromkeys(list(record) + [q.variable for q in qois]))  # what the model records
     probe = RunRequest(member_ids=torch.arange(1), n_units=n_units, duration_s=duration, record=read,
                        record_dt_ms=record_dt, seed=seed, dt_ms=dt_ms, options=options)
-    try:  # the record grid against the model's step or coupling interval, before any member runs
-        record_grid(duration, record_dt, model.grain_ms(params, probe), getattr(model, "grain_name", "the step"))
-    except ConfigError as e:
-        raise ConfigError(f"{w}: [record] dt_ms = {record_dt!r}: {e}") from None
+    if hasattr(model, "grain_ms"):  # the record grid against its step or coupling interval (a model with only
+        try:                         # its own ``run`` keeps its grid to itself)
+            record_grid(duration, record_dt, model.grain_ms(params, probe), getattr(model, "grain_name", "the step"))
+        except ConfigError as e:
+            raise ConfigError(f"{w}: [record] dt_ms = {record_dt!r}: {e}") from None
     try:
         model.check(params, probe)
     except ConfigError as e:
