@@ -167,8 +167,9 @@ def test_checkpoint_loads_in_a_fresh_process_with_bitwise_predictions_and_cli(fn
     store = make_store(fn, "c", members=300, seed=5, replicates=3)
     out = fn / "m.pt"
     assert main(["surrogate", "train", store, "--targets", "y_final,y_mean", "--out", str(out), "--epochs", "60",
-                 "--patience", "20", "--no-progress"]) == 0
+                 "--patience", "20", "--fractions", "0.6,0.2,0.2", "--no-progress"]) == 0
     sur = Surrogate.load(out)
+    assert list(sur.meta["fractions"]) == [0.6, 0.2, 0.2]
     theta = np.array([[0.1, -0.3], [0.7, 0.2]])
     mean, sd = sur.predict(theta)
     code = (f"import numpy as np; from ngvu_torch.uq.surrogate import Surrogate; "
@@ -208,6 +209,10 @@ def test_bad_input_fails_before_work(fn, capsys):
         evaluate(sur, other)
     assert main(["surrogate", "train", store, "--targets", "y_final", "--out", str(fn / "x.pt"), "--hidden", "a"]) == 2
     assert "--hidden 'a'" in capsys.readouterr().err
+    for bad, msg in (("a,b,c", "--fractions 'a,b,c'"), ("0.5,0.5", "fractions = [0.5, 0.5]")):
+        assert main(["surrogate", "train", store, "--targets", "y_final", "--out", str(fn / "x.pt"),
+                     "--fractions", bad]) == 2
+        assert msg in capsys.readouterr().err
     assert not (fn / "x.pt").exists()
     (fn / "notes.pt").write_text("not a checkpoint")  # --overwrite never replaces what ngvu-torch did not write
     assert main(["surrogate", "train", store, "--targets", "y_final", "--out", str(fn / "notes.pt"), "--overwrite"]) == 2

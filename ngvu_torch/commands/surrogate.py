@@ -11,11 +11,11 @@ from ..errors import ConfigError
 HELP = "train, check and query a neural surrogate (Gaussian MLP) of an ensemble store's outputs"
 
 
-def _ints(text: str, what: str) -> tuple[int, ...]:
+def _numbers(text: str, what: str, kind=int, example: str = "64,64") -> tuple:
     try:
-        values = tuple(int(x) for x in text.split(","))
+        values = tuple(kind(x) for x in text.split(","))
     except ValueError:
-        raise ConfigError(f"{what} {text!r}: allowed: comma-separated integers, e.g. 64,64") from None
+        raise ConfigError(f"{what} {text!r}: allowed: comma-separated {kind.__name__}s, e.g. {example}") from None
     return values
 
 
@@ -52,6 +52,8 @@ def add_arguments(p) -> None:
     t.add_argument("--out", required=True, metavar="MODEL.pt", help="checkpoint to write")
     t.add_argument("--pca", type=int, help="reduce the targets to this many principal components (train split)")
     t.add_argument("--hidden", default="64,64", help="hidden layer widths (default 64,64)")
+    t.add_argument("--fractions", metavar="TRAIN,VAL,TEST",
+                   help="split of the design points (default 0.7,0.15,0.15; eval --split uses the checkpoint's)")
     t.add_argument("--ensemble", type=int, default=5, help="networks in the deep ensemble (default 5)")
     t.add_argument("--epochs", type=int, default=1000, help="largest number of epochs (default 1000)")
     t.add_argument("--patience", type=int, default=100, help="early-stopping patience in epochs (default 100)")
@@ -85,12 +87,13 @@ def _train(args) -> int:
     from ..uq.surrogate import Surrogate, TrainConfig
 
     out = _model_path(args.out, must_exist=False, overwrite=args.overwrite)
-    cfg = TrainConfig(hidden=_ints(args.hidden, "--hidden"), ensemble=args.ensemble, lr=args.lr,
+    cfg = TrainConfig(hidden=_numbers(args.hidden, "--hidden"), ensemble=args.ensemble, lr=args.lr,
                       batch_size=args.batch_size, max_epochs=args.epochs, patience=args.patience, seed=args.seed,
                       device=args.device).check()
     targets = [t for t in args.targets.split(",") if t]
-    sur, report = Surrogate.train(args.store, targets, config=cfg, pca=args.pca, progress=not args.no_progress,
-                                  allow_incomplete=args.allow_incomplete)
+    fractions = None if args.fractions is None else _numbers(args.fractions, "--fractions", float, "0.5,0.15,0.35")
+    sur, report = Surrogate.train(args.store, targets, config=cfg, pca=args.pca, fractions=fractions,
+                                  progress=not args.no_progress, allow_incomplete=args.allow_incomplete)
     sur.save(out)
     ex = report["excluded"]["train"]
     print(f"wrote {out}: {len(sur.labels)} output(s) from {report['members']['train']} training and "

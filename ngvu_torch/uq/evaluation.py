@@ -121,7 +121,7 @@ def plot(results: dict, data: dict, labels, out_prefix) -> list[Path]:
         ax.plot(lim, lim, "k--", lw=0.8, label="y = x")
         u = units.get(lab.split("[")[0], "")
         ax.set(xlabel=f"member value ({u})", ylabel=f"surrogate mean ({u})",
-               title=f"{lab}: R2 {results[lab]['r2']:.3f} (achievable {results[lab]['achievable_r2']:.3f})")
+               title=f"{lab}\nR2 {results[lab]['r2']:.3f} (achievable {results[lab]['achievable_r2']:.3f})")
         ax.legend(fontsize=7)
     fig.tight_layout()
     files.append(Path(f"{out_prefix}.parity.png"))
