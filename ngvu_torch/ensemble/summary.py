@@ -48,14 +48,14 @@ def summarize(path, plot: bool = False, allow_incomplete: bool = False) -> tuple
     good = ds.isel(member=np.flatnonzero(ok.numpy())) if int(ok.sum()) else None
     recorded = [v for v in ds.data_vars if ds[v].dims == ("member", "unit", "time")]
     qois = [v for v in ds.data_vars if "qoi" in ds[v].attrs]
-    head = f"{'':24s} {'units':>8s} {'mean':>11s} {'std':>11s} " + " ".join(f"{f'q{round(100*p):02d}':>11s}"
-                                                                       for p in QUANTILES)
-    lines.append(head)
     rows = [(f"{v} (t end)", good[v].isel(time=-1), ("member", "unit")) for v in recorded] + \
         [(v, good[v], good[v].dims) for v in qois] if good is not None else []
+    w = max([24] + [len(label) for label, _, _ in rows])  # the label column fits the longest name
+    lines.append(f"{'':{w}s} {'units':>8s} {'mean':>11s} {'std':>11s} " + " ".join(f"{f'q{round(100*p):02d}':>11s}"
+                                                                              for p in QUANTILES))
     for label, x, dims in rows:
         s = {k: float(a) for k, a in _stats(x.load(), dims).items()}
-        lines.append(f"{label:24s} {x.attrs.get('units', ''):>8s} " + " ".join(f"{s[k]:11.5g}" for k in s))
+        lines.append(f"{label:{w}s} {x.attrs.get('units', ''):>8s} " + " ".join(f"{s[k]:11.5g}" for k in s))
     lines += _sobol_lines(ds, qois)
     files = _plot(Path(path), good, recorded, qois) if plot and good is not None else []
     return "\n".join(lines), files
