@@ -415,6 +415,12 @@ class CoupledModel(DriverBase):
 
     def check(self, params, request) -> None:
         o = self.parse_options(request.options)
+        if params.preset == "seed" and o["coupling"] == "two-way" and o["units"] != "frozen":
+            raise ConfigError("preset seed with coupling = 'two-way': the authors' initial state is no rest at the "
+                              "network's inputs (the transmural pressure is negative in most segments, down to -2.2 kPa "
+                              "on brain99), and with those inputs fed back their units turn non-finite within 0.1 s; "
+                              "allowed: coupling = 'one-way' (their pipeline, --coupling one-way) or preset paper "
+                              "(calibrated at the network's inputs)")
         grain = self.grain_ms(params, request)
         dt_ox = o["oxygen_dt_s"] * 1e3
         if o["pulsatile"]:

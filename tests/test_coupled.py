@@ -158,14 +158,14 @@ def test_linearized_inputs_follow_the_radii_within_the_interval(net):
 
 
 def test_members_split_across_workers_equal_one_process(net):
-    """--workers: the members of a coupled run split across 2 processes (seed vascular units with a sampled
+    """--workers: the members of a coupled run split across 2 processes (seed vascular units one-way with a sampled
     wall parameter: no rest to find) give bitwise the records of one process; the run attributes join the parts. The extras (the representative unit, the arterial beat)
     are joined by member: join_extras on records of both kinds (torch and numpy)."""
     from ngvu_torch.workers import join_extras
 
     kw = dict(network=net, preset="seed", members=2, duration_s=0.05, record=["radius", "flow", "po2_vessel"],
               compile=False,
-              options=FAST | {"units": "vascular", "coupling_dt_s": 0.05, "oxygen_dt_s": 0.05},
+              options=FAST | {"units": "vascular", "coupling": "one-way", "coupling_dt_s": 0.05, "oxygen_dt_s": 0.05},
               per_member={"wall.E_act": torch.tensor([2.0e5, 2.6e5], dtype=torch.float64)})  # members differ
     one, two = (ngvu.simulate("coupled", workers=w, **kw) for w in (1, 2))
     assert sorted(one.data_vars) == sorted(two.data_vars)
@@ -200,7 +200,8 @@ def test_responses_against_the_paired_control(net):
     resp = ["dilation_vs_control", "flow_increase_vs_control", "po2_change_vs_control"]
     ds = ngvu.simulate("coupled", preset="seed", network=net, duration_s=0.05, dt_ms=0.05, compile=False,
                        record=["radius", "flow", "po2_tissue_wall"] + resp,
-                       options=FAST | {"coupling_dt_s": 0.05, "oxygen_dt_s": 0.05, "trace_s": 0.0, "control": True,
+                       options=FAST | {"coupling": "one-way", "coupling_dt_s": 0.05, "oxygen_dt_s": 0.05, "trace_s": 0.0,
+                                       "control": True,
                                        "stimulus": "segments=0,1;rate_hz=100;start_s=0;duration_s=0.05;amplitude=40"})
     s, c = ds.sel(case="stimulus"), ds.sel(case="control")
     assert all(ds[n].dims == ("member", "segment", "time") for n in resp)
@@ -332,6 +333,9 @@ def test_bad_options_are_refused_before_work(net):
                           ({"units": "vascular", "stimulus": "segments=0"}, "drives the units' synapses")):
         with pytest.raises(ConfigError, match=word):
             _driver(net, **options)
+    with pytest.raises(ConfigError, match="preset seed with coupling = 'two-way'"):
+        _driver(net, preset="seed", units="vascular")
+    _driver(net, preset="seed", units="frozen")  # held radii: nothing is fed back
     with pytest.raises(ConfigError, match="need units = full"):
         model = get_model("coupled")
         params = load_params(model.submodels, "paper")
