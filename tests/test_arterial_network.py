@@ -38,7 +38,8 @@ def _write(tmp_path, rows, name="net.csv"):
 
 def test_packaged_table_agrees_with_the_reference_csv(shared_dir):
     """Every number of our table against the reference transcription (Koppl lengths: ACoA 0.5, v17 9.86)."""
-    ref = {r["vessel_id"]: r for r in csv.DictReader(open(shared_dir / "reference/arterial_network_alastruey2007.csv"))}
+    table = shared_dir / "reference/arterial_network_alastruey2007.csv"
+    ref = {r["vessel_id"]: r for r in csv.DictReader(table.read_text().splitlines())}
     for r in _packaged_rows():
         x = ref[r["vessel"]]
         for ours, theirs in [("length_cm", "length_cm_in_koppl_data"), ("radius_cm", "radius_cm"),
@@ -57,7 +58,8 @@ def test_packaged_table_agrees_with_the_reference_csv(shared_dir):
 
 
 def test_derived_wave_speed_and_impedance_match_reference(shared_dir):
-    ref = list(csv.DictReader(open(shared_dir / "reference/arterial_network_alastruey2007.csv")))
+    table = shared_dir / "reference/arterial_network_alastruey2007.csv"
+    ref = list(csv.DictReader(table.read_text().splitlines()))
     mv = member_vessels(load_network(), ARTERIAL)
     c0_ref = torch.tensor([float(r["c0_m_s_derived"]) for r in ref], dtype=torch.float64)
     z0_ref = torch.tensor([float(r["Z0_rho_c0_over_A0_Pa_s_m3_derived"]) for r in ref], dtype=torch.float64)

@@ -24,7 +24,8 @@ T_END = 0.15
 
 
 def _cca_network(shared_dir, tmp_path):
-    row = next(csv.DictReader(open(shared_dir / "reference/boileau2015/cca_network_parameters.csv")))
+    table = shared_dir / "reference/boileau2015/cca_network_parameters.csv"
+    row = next(csv.DictReader(table.read_text().splitlines()))
     path = tmp_path / "cca.csv"
     with open(path, "w") as f:
         f.write("vessel,name,length_cm,radius_cm,wall_thickness_cm,young_modulus_MPa,gamma,inlet_node,outlet_node,"

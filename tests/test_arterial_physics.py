@@ -30,7 +30,8 @@ def periodic():
 def seed_run_b(shared_dir):
     path = shared_dir / "reference/seed_macro_outputs/last_beat_runB_calibrated_windkessel.csv"
     ref = np.genfromtxt(path, delimiter=",", names=True)[:100]  # 0.01 s samples; row 101 = next beat
-    means = list(csv.DictReader(open(shared_dir / "reference/seed_macro_outputs/outlet_mean_flows.csv")))
+    table = shared_dir / "reference/seed_macro_outputs/outlet_mean_flows.csv"
+    means = list(csv.DictReader(table.read_text().splitlines()))
     return ref, {int(r["vessel_no"]): float(r["runB_mean_Q_cm3_per_s"]) for r in means}
 
 
@@ -231,7 +232,8 @@ def test_bad_input_fails_before_work(kwargs, message):
 
 
 def test_windkessel_calibration_reproduces_calibrated_37(shared_dir):
-    rows = list(csv.DictReader(open(shared_dir / "reference/arterial_network_alastruey2007_windkessel.csv")))
+    table = shared_dir / "reference/arterial_network_alastruey2007_windkessel.csv"
+    rows = list(csv.DictReader(table.read_text().splitlines()))
     cal = calibrate_windkessels()
     assert cal.c_1d == pytest.approx(4.2905e-9, rel=1e-3)  # arterial_1d.md sec. 4
     assert cal.c_available == pytest.approx(5.1595e-9, rel=1e-3)

@@ -3,6 +3,7 @@ scipy Radau solve, the multirate step and bad-input handling."""
 
 import csv
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,7 +23,7 @@ def block(preset, **overrides):
 
 
 def read_csv(path):
-    rows = [r for r in csv.reader(open(path)) if r and not r[0].startswith("#")]
+    rows = [r for r in csv.reader(Path(path).read_text().splitlines()) if r and not r[0].startswith("#")]
     return {h: np.array([float(r[i]) for r in rows[1:]]) for i, h in enumerate(rows[0])}
 
 
