@@ -96,18 +96,18 @@ NETWORK_VARIABLES = {
     "po2_tissue_mean": Observable("mmHg", "tissue pO2, mean over the grid cells"),
     "po2_tissue_wall": Observable("mmHg", "tissue pO2 next to the segment (averaged over its wall surface)"),
 }
-# the stimulus run against its paired control (``control = true``), per segment and member: (variable read, how)
+# the stimulus run against its paired control (``control = true``), per segment and member: (observable, variable
+# read, how; on torch tensors and xarray alike, so the hyperemia figure uses the same)
 RESPONSES = {
-    "dilation_vs_control": ("radius", lambda s, c: 100.0 * (s / c - 1.0)),
-    "flow_increase_vs_control": ("flow", lambda s, c: 100.0 * (s.abs() / c.abs() - 1.0)),
-    "po2_change_vs_control": ("po2_tissue_wall", lambda s, c: s - c),
+    "dilation_vs_control": (Observable("%", "segment dilation against the paired control, 100 (R / R_control - 1)"),
+                            "radius", lambda s, c: 100.0 * (s / c - 1.0)),
+    "flow_increase_vs_control": (Observable("%", "segment flow increase against the paired control, "
+                                            "100 (|Q| / |Q_control| - 1)"),
+                                 "flow", lambda s, c: 100.0 * (abs(s) / abs(c) - 1.0)),
+    "po2_change_vs_control": (Observable("mmHg", "tissue pO2 next to the segment minus the paired control's"),
+                              "po2_tissue_wall", lambda s, c: s - c),
 }
-RESPONSE_VARIABLES = {
-    "dilation_vs_control": Observable("%", "segment dilation against the paired control, 100 (R / R_control - 1)"),
-    "flow_increase_vs_control": Observable("%", "segment flow increase against the paired control, "
-                                           "100 (|Q| / |Q_control| - 1)"),
-    "po2_change_vs_control": Observable("mmHg", "tissue pO2 next to the segment minus the paired control's"),
-}
+RESPONSE_VARIABLES = {n: r[0] for n, r in RESPONSES.items()}
 UNIT_ONLY = {k: v for k, v in UNIT_VARIABLES.items() if k not in NETWORK_VARIABLES}  # radius is the segment's
 VARIABLES = NETWORK_VARIABLES | RESPONSE_VARIABLES | UNIT_ONLY
 DIMS = {"pressure_vessel": ("node",), "po2_tissue_slice": ("y", "x"), "pressure_tissue_slice": ("y", "x"),
@@ -887,7 +887,7 @@ class CoupledModel(DriverBase):
         base = {"flow": "flow", "wss": "wall_shear_stress", "p_transmural": "transmural_pressure",
                 "po2_vessel": "po2_segment", "po2_tissue_mean": "po2_tissue_mean"}
         wanted = list(dict.fromkeys([n for n in names if n not in RESPONSES] +
-                                    [RESPONSES[n][0] for n in names if n in RESPONSES]))
+                                    [RESPONSES[n][1] for n in names if n in RESPONSES]))
         got = self.micro.observe(micro, [base[n] for n in wanted if n in base])
         get = {
             "radius": lambda: state.radius_um,  # the units' radii (bitwise; the flow holds the last valid ones)
@@ -917,7 +917,7 @@ class CoupledModel(DriverBase):
             out[n] = self._cases(state, x)
         for n in names:
             if n in RESPONSES:  # [M, cases, segment]: the stimulus run (case 0) against its control (case 1)
-                var, how = RESPONSES[n]
+                _, var, how = RESPONSES[n]
                 out[n] = how(out[var][:, 0], out[var][:, 1])
         return {n: out[n] for n in names}
 

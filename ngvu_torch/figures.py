@@ -355,16 +355,22 @@ def _slice_figure(ds, name, members, case) -> Figure:
 def hyperemia(ds: xr.Dataset) -> xr.Dataset:
     """Activated segments against the control run, per member and time (module docstring): ``dilation``
     and ``flow_increase`` (%), means over the activated segments, and ``po2_change`` (mmHg)."""
+    from .coupled import RESPONSES
+
     _require(ds, "hyperemia")
     act = np.asarray(ds["activated"].values, dtype=bool)
     stim, ctrl = ds.sel(case="stimulus"), ds.sel(case="control")
     seg = {"segment": np.flatnonzero(act)}
-    r = (stim["radius"].isel(seg) / ctrl["radius"].isel(seg) - 1).mean("segment") * 100
-    q = (abs(stim["flow"].isel(seg)) / abs(ctrl["flow"].isel(seg)) - 1).mean("segment") * 100
+
+    def response(name):  # the model's own response (coupled.RESPONSES), averaged over the activated segments
+        _, var, how = RESPONSES[name]
+        return how(stim[var].isel(seg), ctrl[var].isel(seg)).mean("segment")
+
+    r, q = response("dilation_vs_control"), response("flow_increase_vs_control")
     if "po2_tissue_wall" in ds:  # tissue pO2 around the activated segments
-        o = (stim["po2_tissue_wall"].isel(seg) - ctrl["po2_tissue_wall"].isel(seg)).mean("segment")
+        o = response("po2_change_vs_control")
     else:
-        o = stim["po2_tissue_mean"] - ctrl["po2_tissue_mean"]
+        o = RESPONSES["po2_change_vs_control"][2](stim["po2_tissue_mean"], ctrl["po2_tissue_mean"])
     return xr.Dataset({
         "dilation": r.transpose("member", "time").assign_attrs(units="%", long_name="dilation"),
         "flow_increase": q.transpose("member", "time").assign_attrs(units="%",
