@@ -71,13 +71,14 @@ import torch
 
 from .arterial import pica
 from .cell import synapse as syn_mod, vascular as vas_mod
-from .cell.unit import SLOW_DT_MS, SLOW_DT_S, SUBMODELS as UNIT_SUBMODELS, VARIABLES as UNIT_VARIABLES, UnitModel
+from .cell.unit import (RESPONSES as UNIT_RESPONSES, SLOW_DT_MS, SLOW_DT_S, SUBMODELS as UNIT_SUBMODELS,
+                        VARIABLES as UNIT_VARIABLES, UnitModel)
 from .compile_cache import StepCost, pays
 from .errors import ConfigError
 from .integrate import splitting, status as st
 from .micro import driver as micro_driver
 from .micro.boundary import flow_boundary
-from .models import DriverBase, Observable
+from .models import CASES, DriverBase, Observable
 from .units import PA_TO_MMHG, UM_TO_M
 
 NETWORK_VARIABLES = {
@@ -97,10 +98,8 @@ NETWORK_VARIABLES = {
     "po2_tissue_wall": Observable("mmHg", "tissue pO2 next to the segment (averaged over its wall surface)"),
 }
 # the stimulus run against its paired control (``control = true``), per segment and member: (observable, variable
-# read, how; on torch tensors and xarray alike, so the hyperemia figure uses the same)
-RESPONSES = {
-    "dilation_vs_control": (Observable("%", "segment dilation against the paired control, 100 (R / R_control - 1)"),
-                            "radius", lambda s, c: 100.0 * (s / c - 1.0)),
+# read, how; on torch tensors and xarray alike, so the hyperemia figure uses the same): the unit's dilation, flow, pO2
+RESPONSES = UNIT_RESPONSES | {
     "flow_increase_vs_control": (Observable("%", "segment flow increase against the paired control, "
                                             "100 (|Q| / |Q_control| - 1)"),
                                  "flow", lambda s, c: 100.0 * (abs(s) / abs(c) - 1.0)),
@@ -124,7 +123,6 @@ TRACE_DT_MS = 0.1  # fine synapse traces of the representative unit
 # 1 / 16 members
 TRACE_PIECE_EAGER = StepCost(fixed=11.2e-3, per_column=1.2e-5)  # 12.0 ms at 64 columns
 TRACE_PIECE_COMPILED = StepCost(fixed=0.6e-3, per_column=1.5e-6)  # 0.7 ms at 64 columns
-CASES = ("stimulus", "control")
 FEEDBACK_STEP = 1.25  # the largest change of a unit's R0_pas by one calibration replay with the flow fed back
 COUPLINGS = ("two-way", "one-way")
 UNIT_KINDS = ("full", "vascular", "frozen")
@@ -459,7 +457,7 @@ class CoupledModel(DriverBase):
         against the control (:data:`RESPONSES`) has a ``case`` dimension first."""
         o = options if options is not None else self._opts
         dims = self.dims.get(name, (self.axis,))
-        return (("case",) + dims) if o is not None and o["control"] and name not in RESPONSES else dims
+        return (("case",) + dims) if o is not None and o.get("control") and name not in RESPONSES else dims
 
     def default_record(self, params) -> tuple[str, ...]:
         return DEFAULT_RECORD

@@ -58,6 +58,7 @@ from matplotlib.figure import Figure
 
 from .errors import ConfigError
 from .integrate import status as st
+from .models import CASES
 
 MARKER = "ngvu_torch_figure"  # PNG text key of every figure written here (value: the figure name)
 PERCENTILES = (5, 95)  # the ensemble band
@@ -65,7 +66,6 @@ TRACE_NAMES = frozenset({"v_pre_glu", "v_pre_gaba", "epsc", "ipsc", "psp", "glu_
                          "glu_free", "gaba_free"})  # unit variables that also have fine traces
 TIME_DIMS = ("time", "unit_time", "trace_time")
 SLICE_TIMES_S = (10.0, 20.0, 30.0, 40.0, 50.0, 60.0)  # the paper's slice panels
-CASES = ("stimulus", "control")
 DPI = 110
 
 

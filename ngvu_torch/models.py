@@ -26,6 +26,9 @@ import torch
 from .errors import ConfigError
 
 
+CASES = ("stimulus", "control")  # the ``case`` dim of a run with its paired control (``control = true``)
+
+
 class Observable(NamedTuple):
     """A recordable quantity or input: its units and long name. Its dims after ``member`` are
     ``(driver.axis,)`` unless the driver's ``dims`` says otherwise (``time`` is appended by the recorder)."""

@@ -57,7 +57,7 @@ def run_dataset(driver, params, request, result, extra_attrs: dict | None = None
     variables = {}
     for name, v in result.variables.items():
         units, long_name = driver.variables[name]
-        dims = ("member", *driver.variable_dims(name), "time")
+        dims = ("member", *driver.variable_dims(name, request.options), "time")
         if dims[-3:] == ("y", "x", "time"):  # a field on a plane: CF order (..., time, y, x)
             dims, v = dims[:-3] + ("time", "y", "x"), v.movedim(-1, -3)
         variables[name] = (dims, v, units, long_name)

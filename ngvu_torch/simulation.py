@@ -144,7 +144,7 @@ def _member_ids(members) -> torch.Tensor:
         if members < 1:
             raise ConfigError(f"members = {members!r}: need at least 1")
         return torch.arange(int(members), dtype=torch.int64)
-    ids = torch.as_tensor(np.asarray(members), dtype=torch.int64).reshape(-1)
+    ids = torch.as_tensor(np.array(members), dtype=torch.int64).reshape(-1)  # a copy: read-only arrays too
     if ids.numel() < 1 or bool((ids < 0).any()):
         raise ConfigError(f"members = {members!r}: a count >= 1 or a list of global member ids >= 0")
     return ids

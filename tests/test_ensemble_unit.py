@@ -2,6 +2,7 @@
 dask resume give the same store. One 50-ms exchange window (1000 synapse steps of 0.05 ms), 4 members."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import xarray as xr
 from ngvu_torch.ensemble.runner import run_ensemble
 from ngvu_torch.ensemble.spec import load_spec
 from ngvu_torch.ensemble.store import EnsembleStore
+from ngvu_torch.errors import ConfigError
 from test_ensemble_support import assert_stores_identical
 
 pytest.importorskip("ngvu_torch.cell.unit", reason="the unit model has not landed")
@@ -85,3 +87,89 @@ def test_sigkill_then_resume_on_dask_equals_one_chunk_run(ref):
     resumed = run_ensemble(load_spec(d / "spec.toml", out=str(out), chunk_size=2), workers=2, progress=False)
     assert (resumed.chunks_run, resumed.chunks_skipped) == (1, 1)
     assert_stores_identical(d / "ref.zarr", out)  # == one chunk of 4 in one process
+
+
+CONTROL_SPEC = """
+model = "unit"
+preset = "paper"
+duration_s = 0.1
+dt_ms = 0.05
+n_units = 2
+members = 4
+seed = 8
+chunk_size = 4
+[options]
+control = true
+[set]
+"stimulus.glu_start" = 20.0
+[record]
+variables = ["dilation_vs_control"]
+dt_ms = 50.0
+[sampler]
+method = "lhs"
+replicates = 2
+[params."stimulus.glu_period"]
+dist = "uniform"
+low = 5.0
+high = 20.0
+[qoi]
+mean_radius = { kind = "mean", variable = "radius", case = "stimulus", per = "member" }
+control_radius_end = { kind = "final", variable = "radius", case = "control" }
+peak_dilation = { kind = "max", variable = "dilation_vs_control", per = "member" }
+"""
+
+
+def test_paired_control_shares_the_random_streams(tmp_path):
+    """``control = true``: each member runs as specified and again with the preset's stimulus, on the same random
+    streams. Both cases equal the separate runs bitwise (the stimulus run with its train; the control with the
+    preset's single pulse at t = 0), the response is 100 (R / R_control - 1) of the two, and the QoIs read the case
+    they name (numpy on the separate runs)."""
+    import ngvu_torch as ngvu
+
+    (tmp_path / "c.toml").write_text(CONTROL_SPEC)
+    spec = load_spec(tmp_path / "c.toml", out=str(tmp_path / "c.zarr"))
+    assert run_ensemble(spec, progress=False).status_counts == {"ok": 4}
+    ds = xr.open_zarr(spec.out)
+    ids, period = ds.member.values, ds.sample.sel(param="stimulus.glu_period").values
+    kw = dict(preset="paper", members=ids, n_units=2, duration_s=0.1, dt_ms=0.05, seed=8, record=["radius"],
+              compile=False)
+    stim = ngvu.simulate("unit", overrides={"stimulus.glu_start": 20.0},
+                         per_member={"stimulus.glu_period": period}, **kw).radius.values
+    ctrl = ngvu.simulate("unit", **kw).radius.values
+    assert not np.array_equal(stim, ctrl)  # the train acts
+    assert np.array_equal(ds.dilation_vs_control.values, 100.0 * (stim / ctrl - 1.0))
+    assert np.array_equal(ds.mean_radius.values, stim.mean(axis=(1, 2)))
+    assert np.array_equal(ds.control_radius_end.values, ctrl[..., -1])
+    assert np.array_equal(ds.peak_dilation.values, (100.0 * (stim / ctrl - 1.0)).max(-1).mean(-1))
+    both = ngvu.simulate("unit", overrides={"stimulus.glu_start": 20.0}, per_member={"stimulus.glu_period": period},
+                         options={"control": True}, **kw)
+    assert both.radius.dims == ("member", "case", "unit", "time") and list(both.case.values) == ["stimulus", "control"]
+    assert np.array_equal(both.radius.sel(case="stimulus").values, stim)
+    assert np.array_equal(both.radius.sel(case="control").values, ctrl)
+
+
+@pytest.mark.parametrize("edit, fragment", [
+    (lambda s: s.replace('"stimulus.glu_start" = 20.0', "").replace('[params."stimulus.glu_period"]',
+                                                                   '[params."wall.E_act"]').replace(
+        "low = 5.0\nhigh = 20.0", "low = 2.0e5\nhigh = 2.4e5"), "control = true needs a stimulus"),
+    (lambda s: "\n".join(line for line in s.replace("control = true", "control = false").splitlines()
+                         if "case =" not in line), "dilation_vs_control compare the run"),
+    (lambda s: s.replace('variables = ["dilation_vs_control"]', 'variables = ["radius"]'),
+     "or give the QoI case = 'stimulus' or 'control'"),
+    (lambda s: s.replace('case = "control"', 'case = "both"'), "case = 'both'; allowed: stimulus, control"),
+    (lambda s: s.replace("control = true", "control = 1"), "control = 1; allowed: true, false"),
+])
+def test_paired_control_bad_specs_fail_before_work(tmp_path, edit, fragment):
+    (tmp_path / "c.toml").write_text(edit(CONTROL_SPEC))
+    with pytest.raises(ConfigError, match=re.escape(fragment)):
+        load_spec(tmp_path / "c.toml", out=str(tmp_path / "c.zarr"))
+    assert not (tmp_path / "c.zarr").exists()
+
+
+def test_qoi_case_needs_a_run_with_control(tmp_path):
+    s = CONTROL_SPEC.replace("[options]\ncontrol = true\n", "").replace(
+        'variables = ["dilation_vs_control"]', 'variables = ["radius"]').replace(
+        "peak_dilation = { kind = \"max\", variable = \"dilation_vs_control\", per = \"member\" }\n", "")
+    (tmp_path / "c.toml").write_text(s)
+    with pytest.raises(ConfigError, match="without a case .the run has no paired control."):
+        load_spec(tmp_path / "c.toml", out=str(tmp_path / "c.zarr"))

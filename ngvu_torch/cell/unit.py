@@ -16,6 +16,14 @@ network (transmural pressure ``p_transmural``, wall shear stress ``wss``, both P
 inputs of :meth:`UnitModel.advance`, held over the interval; without them they keep their initial
 values (the request's, else the block's defaults). ``vascular`` (:class:`VascularModel`) runs the
 block alone under the K+ (and glutamate) protocols of Dormanns et al. 2015 and 2016.
+
+Option ``control = true`` runs every member twice in one batch with the same member id, hence the same
+random streams (IP3R noise, release, sensors): as requested (case ``stimulus``) and with every ``stimulus.*``
+parameter at its preset value (case ``control``; paper and seed: one Glu pulse every 10 s and one GABA pulse
+every 8 s from t = 0, the authors' protocol). Every variable then has a ``case`` dimension first, except the
+responses against the control (:data:`RESPONSES`), e.g. ``dilation_vs_control`` = 100 (R / R_control - 1):
+the noise both cases share cancels in them, which is what makes a stimulus response measurable per member
+(docs/uq.md).
 """
 
 from __future__ import annotations
@@ -27,7 +35,8 @@ import torch
 from ..compile_cache import StepCost, pays
 from ..errors import ConfigError
 from ..integrate import status as st
-from ..models import DriverBase, Observable
+from ..models import CASES, DriverBase, Observable
+from ..params import load_params
 from . import synapse as syn_mod
 from . import vascular as vas_mod
 
@@ -39,6 +48,13 @@ DEFAULT_RADIUS_UM = 4.5  # vessel 1 of brain99, the paper's 0D figures
 NETWORK_INPUTS = {"p_transmural": Observable("Pa", "transmural pressure"),
                   "wss": Observable("Pa", "wall shear stress")}
 INPUTS = {"radius_um": Observable("um", "initial (segment) radius")} | NETWORK_INPUTS
+# the run with a stimulus against its paired control (option ``control``): name -> (observable, variable read,
+# formula on the two cases), on torch tensors and xarray alike (the coupled model adds its flow and pO2)
+RESPONSES = {
+    "dilation_vs_control": (Observable("%", "dilation against the paired control, 100 (R / R_control - 1)"),
+                            "radius", lambda s, c: 100.0 * (s / c - 1.0)),
+}
+UNIT_OPTIONS = ("compile_vascular", "control")  # the unit's own options; the rest are the synapse's
 PROTOCOLS = {"dormanns2015": 2015, "dormanns2016": 2016}  # vascular-only preset -> Dormanns protocol year
 # compile="auto" costs of one vascular window (ROS2 with its adaptive substeps) at a padded batch width, and the
 # cold compile of its right-hand side (two graphs), measured like the synapse's (synapse.EAGER_STEP) with
@@ -129,32 +145,86 @@ class _CellDriver(DriverBase):
 class UnitState:
     synapse: syn_mod.SynapseState
     vascular: VascularState
+    cases: int = 1  # 2 with the paired control: the members as requested, then their control
 
 
 class UnitModel(_CellDriver):
     """The full unit (model name ``unit``): inputs ``radius_um`` (initial / segment radius, default
-    4.5 um), ``p_transmural`` and ``wss`` (Pa); options: the synapse options (:class:`SynapseOptions`)
-    and ``compile_vascular`` (bool, default: as ``compile``)."""
+    4.5 um), ``p_transmural`` and ``wss`` (Pa); options: the synapse options (:class:`SynapseOptions`),
+    ``compile_vascular`` (bool, default: as ``compile``) and ``control`` (bool, default false: the paired
+    control, module docstring)."""
 
     name = "unit"
     submodels = SUBMODELS
     presets = ("paper", "seed")
-    variables = VARIABLES
+    variables = VARIABLES | {n: r[0] for n, r in RESPONSES.items()}
 
     def __init__(self):
         self.synapse = syn_mod.SynapseModel()
 
     def parse_options(self, options: dict) -> dict:
-        cv = options.get("compile_vascular")
-        if cv is not None and not isinstance(cv, bool):
-            raise ConfigError(f"options: compile_vascular = {cv!r}; allowed: true, false")
-        rest = {k: v for k, v in options.items() if k != "compile_vascular"}
-        return self.synapse.parse_options(rest) | ({"compile_vascular": cv} if cv is not None else {})
+        for key in UNIT_OPTIONS:
+            v = options.get(key)
+            if v is not None and not isinstance(v, bool):
+                raise ConfigError(f"options: {key} = {v!r}; allowed: true, false")
+        rest = {k: v for k, v in options.items() if k not in UNIT_OPTIONS}
+        return self.synapse.parse_options(rest) | {k: options[k] for k in UNIT_OPTIONS if options.get(k) is not None}
+
+    def variable_dims(self, name: str, options: dict | None = None) -> tuple[str, ...]:
+        """With ``control`` (of the parsed ``options``) every variable but the responses has a ``case`` dimension
+        first."""
+        control = bool((options or {}).get("control"))
+        return ("case", self.axis) if control and name not in RESPONSES else (self.axis,)
+
+    def coords(self, request) -> dict:
+        if not request.options.get("control"):
+            return {}
+        return {"case": ("case", list(CASES), {"long_name": "stimulus run or paired control (stimulus.* at the "
+                                                             "preset's values, the same random streams)"})}
+
+    def check(self, params, request) -> None:
+        """Responses need the control; the control needs a stimulus: a ``stimulus.*`` parameter set away from
+        the preset's value or given per member or unit."""
+        resp = [n for n in request.record if n in RESPONSES]
+        if resp and not request.options.get("control"):
+            raise ConfigError(f"record: {', '.join(resp)} compare the run with its paired control; they need the "
+                              "option control = true")
+        if request.options.get("control") and not self._stimulus_names(params, request):
+            raise ConfigError("options: control = true needs a stimulus: set or sample a stimulus.* parameter away "
+                              "from the preset's value (the control runs with the preset's)")
+
+    @staticmethod
+    def _stimulus_names(params, request) -> list[str]:
+        """The ``stimulus.*`` parameters of ``request`` that may differ from the preset's values."""
+        preset = load_params(("stimulus",), params.preset)
+        return [n for n in preset if n in request.per_member or n in request.per_unit
+                or params.value(n) != preset.value(n)]
+
+    def _cases(self, params, request):
+        """The request of the batch: ``request`` itself, or with ``control`` its members twice (same ids: the same
+        random streams), the second time with every ``stimulus.*`` parameter at the preset's value."""
+        if not request.options.get("control"):
+            return request
+        preset = load_params(("stimulus",), params.preset)
+        stim = self._stimulus_names(params, request)
+        m, n = request.members, request.n_units
+        per_unit = {}
+        for name in stim:  # [2M, n]: the requested values, then the preset's
+            v = request.per_unit.get(name)
+            if v is None:
+                v = request.per_member[name][:, None] if name in request.per_member else torch.tensor(params.value(name))
+                v = torch.as_tensor(v, dtype=torch.float64).expand(m, n)
+            per_unit[name] = torch.cat([v, torch.full((m, n), preset.value(name), dtype=torch.float64)])
+        for name, v in request.per_unit.items():
+            per_unit.setdefault(name, v.repeat(2, 1))
+        per_member = {k: v.repeat(2) for k, v in request.per_member.items() if k not in per_unit}
+        return replace(request, member_ids=request.member_ids.repeat(2), per_member=per_member, per_unit=per_unit,
+                       inputs={k: v.repeat(2, 1) for k, v in request.inputs.items()})
 
     @staticmethod
     def _synapse_request(request):
-        """The request of the synapse inside: the options without ``compile_vascular``."""
-        return replace(request, options={k: v for k, v in request.options.items() if k != "compile_vascular"})
+        """The request of the synapse inside: the options without the unit's own."""
+        return replace(request, options={k: v for k, v in request.options.items() if k not in UNIT_OPTIONS})
 
     def dt_ms(self, params, request) -> float:
         return self.synapse.dt_ms(params, self._synapse_request(request))
@@ -162,7 +232,8 @@ class UnitModel(_CellDriver):
     def run_costs(self, params, request) -> tuple[float, float, float]:
         """Expected seconds ``(eager, compiled, compile)``: the synapse's (:meth:`SynapseModel.run_costs`) plus one
         vascular window per :data:`SLOW_DT_MS` (:data:`VASCULAR_EAGER`, :data:`VASCULAR_COMPILED`) and the
-        compile of the vascular right-hand side (:data:`VASCULAR_COMPILE_S`)."""
+        compile of the vascular right-hand side (:data:`VASCULAR_COMPILE_S`); the control doubles the batch."""
+        request = self._cases(params, request)
         eager, compiled, compile_s = self.synapse.run_costs(params, self._synapse_request(request))
         v_eager, v_compiled = self.vascular_costs(request)
         return eager + v_eager, compiled + v_compiled, compile_s + VASCULAR_COMPILE_S
@@ -184,18 +255,24 @@ class UnitModel(_CellDriver):
             "compile_vascular": request.compile if cv is None else cv}
 
     def init(self, params, request) -> UnitState:
+        self.check(params, request)
+        cases = 2 if request.options.get("control") else 1
+        request = self._cases(params, request)
         dt = self.dt_ms(params, request)
         n_fast = round(SLOW_DT_MS / dt)
         if abs(n_fast * dt - SLOW_DT_MS) > 1e-9 * SLOW_DT_MS:
             raise ConfigError(f"--dt {dt} ms must divide the exchange step {SLOW_DT_MS} ms")
         compile_vascular = self.resolved_options(params, request)["compile_vascular"]
         vascular = _vascular_state(params, request, params.preset, compile_vascular)
-        return UnitState(self.synapse.init(params, self._synapse_request(request)), vascular)
+        return UnitState(self.synapse.init(params, self._synapse_request(request)), vascular, cases)
 
     def advance(self, state: UnitState, duration_s: float, inputs=None) -> UnitState:
-        """``duration_s`` (whole exchange windows) with the network ``inputs`` held; release events of the
-        interval in ``state.synapse.sums``."""
-        self._hold(state.vascular, inputs)
+        """``duration_s`` (whole exchange windows) with the network ``inputs`` (``[members, n_units]``, both cases
+        alike) held; release events of the interval in ``state.synapse.sums``."""
+        v = state.vascular
+        if inputs and state.cases == 2:
+            inputs = {k: x.repeat(2, 1) for k, x in self.check_inputs(inputs, v.members // 2, v.n_units).items()}
+        self._hold(v, inputs)
         batch = state.synapse.batch
         events = {n: torch.zeros(batch, dtype=state.synapse.y.dtype, device=state.synapse.y.device)
                   for n in syn_mod.EVENT_VARIABLES}
@@ -203,7 +280,7 @@ class UnitModel(_CellDriver):
             u = self.synapse_window(state)
             for n in events:
                 events[n] += state.synapse.sums[n][:batch]
-            self.vascular_window(state.vascular, u)
+            self.vascular_window(v, u)
         state.synapse.sums = events
         return state
 
@@ -233,12 +310,26 @@ class UnitModel(_CellDriver):
         v.windows += 1
 
     def observe(self, state: UnitState, names) -> dict[str, torch.Tensor]:
-        out = self._observe_vascular(state.vascular, names)
-        out |= self.synapse.observe(state.synapse, [n for n in names if n in syn_mod.VARIABLES])
+        """Observables ``[members, n_units]``; with the control ``[members, case, n_units]``, and the responses
+        (:data:`RESPONSES`) of the stimulus case (0) against the control (1) ``[members, n_units]``."""
+        wanted = list(dict.fromkeys(RESPONSES[n][1] if n in RESPONSES else n for n in names))
+        out = self._observe_vascular(state.vascular, wanted)
+        out |= self.synapse.observe(state.synapse, [n for n in wanted if n in syn_mod.VARIABLES])
+        if state.cases == 2:  # [2M, n] -> [M, case, n]
+            out = {n: x.reshape(2, -1, *x.shape[1:]).transpose(0, 1) for n, x in out.items()}
+        for n in names:
+            if n in RESPONSES:
+                _, var, how = RESPONSES[n]
+                out[n] = how(out[var][:, 0], out[var][:, 1])
         return {n: out[n] for n in names}
 
     def status(self, state: UnitState) -> torch.Tensor:
-        return st.per_member(state.vascular.code, state.vascular.n_units)
+        """Per member; with the control, the worse of its two cases."""
+        code = st.per_member(state.vascular.code, state.vascular.n_units)
+        if state.cases == 2:
+            m = code.shape[0] // 2
+            code = st.merge(code[:m], code[m:])
+        return code
 
 
 class VascularModel(_CellDriver):

@@ -4,7 +4,8 @@ A QoI reads one recorded variable x(t_k) ``[members, n_units, n_time]`` over the
 lies in a window [t0, t1] (default: the whole run) and gives one value per unit ``(member, unit)``;
 ``per = "member"`` averages that over the member's units ``(member,)``, or over the units listed in
 ``select`` (indices on the model's unit axis, e.g. the activated segments of a coupled run: a region's
-response). Kinds:
+response). With a paired control (model option ``control``) a variable has a ``case`` dim; ``case = "stimulus"``
+or ``"control"`` reads that case (the responses against the control have none). Kinds:
 
 ==================  =====================================================  =============
 kind                value                                                  units
@@ -28,10 +29,11 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import ConfigError
+from ..models import CASES
 
 KINDS = ("max", "min", "mean", "std", "final", "time_of_max", "dilation_percent", "change", "event_rate")
 BASELINE_KINDS = ("dilation_percent", "change")  # kinds that compare the window with a baseline window
-_KEYS = {"kind", "variable", "per", "select", "window_s", "baseline_s", "long_name"}
+_KEYS = {"kind", "variable", "per", "select", "case", "window_s", "baseline_s", "long_name"}
 
 
 @dataclass(frozen=True)
@@ -45,11 +47,13 @@ class QoI:
     units: str
     long_name: str
     select: tuple[int, ...] | None = None  # the units a per-member QoI averages over (None: all)
+    case: str | None = None  # the case read of a variable with a case dim (a run with its paired control)
 
     def as_dict(self) -> dict:
         out = {"kind": self.kind, "variable": self.variable, "per": self.per,
                "window_s": self.window_s, "baseline_s": self.baseline_s, "units": self.units}
-        return out | ({"select": list(self.select)} if self.select is not None else {})
+        return (out | ({"select": list(self.select)} if self.select is not None else {})
+                | ({"case": self.case} if self.case is not None else {}))
 
     def dims(self) -> tuple[str, ...]:
         return ("member", "unit") if self.per == "unit" else ("member",)
@@ -57,6 +61,8 @@ class QoI:
     def compute(self, time_s: torch.Tensor, variables: dict[str, torch.Tensor], record_dt_s: float) -> torch.Tensor:
         """The QoI of one chunk: ``[members, n_units]`` or ``[members]``."""
         full = variables[self.variable]
+        if self.case is not None:  # [members, case, units, time]
+            full = full[:, CASES.index(self.case)]
         if self.select is not None:
             full = full[:, list(self.select)]
         x, t = _window(full, time_s, self.window_s)
@@ -120,6 +126,9 @@ def parse_qoi(name: str, table: dict, model, duration_s: float, where: str, n_un
         if per != "member":
             raise ConfigError(f"{where}: select = {select!r} needs per = 'member' (the mean over the selected units)")
         select = tuple(select)
+    case = table.get("case")
+    if case is not None and case not in CASES:
+        raise ConfigError(f"{where}: case = {case!r}; allowed: {', '.join(CASES)}")
     window = _interval(table, "window_s", duration_s, where)
     baseline = _interval(table, "baseline_s", duration_s, where)
     variable = table.get("variable")
@@ -131,7 +140,7 @@ def parse_qoi(name: str, table: dict, model, duration_s: float, where: str, n_un
                           "need baseline_s, other kinds take none")
     vunits, vlong = model.variables[variable]
     units = {"time_of_max": "s", "dilation_percent": "%", "event_rate": "1/s"}.get(kind, vunits)
-    long = f"{kind} of {vlong}"
+    long = f"{kind} of {vlong}" + (f" ({case} case)" if case else "")
     if per == "member":
         long += f" (mean over units {', '.join(map(str, select))})" if select else " (mean over units)"
-    return QoI(name, kind, variable, per, window, baseline, units, table.get("long_name", long), select)
+    return QoI(name, kind, variable, per, window, baseline, units, table.get("long_name", long), select, case)

@@ -129,9 +129,7 @@ class EnsembleSpec:
 
     def model_variables(self) -> tuple[str, ...]:
         """Variables the model must record: the stored ones and those the QoIs read."""
-        need = list(self.record)
-        need += [q.variable for q in self.qois if q.variable and q.variable not in need]
-        return tuple(need)
+        return tuple(dict.fromkeys(list(self.record) + [q.variable for q in self.qois if q.variable]))
 
     def resolved(self) -> dict:
         """Plain-data spec with every default filled in (stored in the output's attributes)."""
@@ -323,7 +321,7 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
         if not isinstance(table, dict):
             raise ConfigError(f"{qw}: must be a table with kind = ...")
         qois.append(parse_qoi(name, table, model, duration, qw, n_units))
-        _per_axis(model, qois[-1].variable, options, f"{qw} variable")
+        _per_axis(model, qois[-1].variable, options, f"{qw} variable", qois[-1].case)
 
     times = record_times(duration, record_dt)
     if not times.size:
@@ -337,8 +335,13 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
     out = str(check_out_path(out).resolve())  # absolute: dask workers may run elsewhere
     compile = compile if compile is not None else _get(doc, "compile", (str, bool), w, "auto")
     read = tuple(dict.fromkeys(list(record) + [q.variable for q in qois]))  # what the model records
+    per: dict[str, dict] = {"member": {}, "unit": {}}
+    for p in pspecs:  # the sampled parameters at their nominal values: their names for the model's checks
+        v = params.value(p.name)
+        per[p.per][p.name] = torch.tensor([v]) if p.per == "member" else torch.full((1, n_units), v)
     probe = RunRequest(member_ids=torch.arange(1), n_units=n_units, duration_s=duration, record=read,
-                       record_dt_ms=record_dt, seed=seed, dt_ms=dt_ms, options=options)
+                       record_dt_ms=record_dt, seed=seed, dt_ms=dt_ms, options=options, per_member=per["member"],
+                       per_unit=per["unit"])
     if hasattr(model, "grain_ms"):  # the record grid against its step or coupling interval (a model with only
         try:                         # its own ``run`` keeps its grid to itself)
             record_grid(duration, record_dt, model.grain_ms(params, probe), getattr(model, "grain_name", "the step"))
@@ -361,12 +364,22 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
     )
 
 
-def _per_axis(model, name: str, options: dict, where: str) -> None:
-    """An ensemble store and its QoIs keep (member, axis, time) variables only (with the parsed ``options``)."""
-    if getattr(model, "axis", None) is not None and model.variable_dims(name, options) != (model.axis,):
+def _per_axis(model, name: str, options: dict, where: str, case: str | None = None) -> None:
+    """An ensemble store and its QoIs keep (member, axis, time) variables only (with the parsed ``options``); a QoI
+    with ``case`` reads one case of a (member, case, axis, time) variable."""
+    if getattr(model, "axis", None) is None:
+        return
+    dims = model.variable_dims(name, options)
+    if case is not None:
+        if dims[:1] != ("case",):
+            raise ConfigError(f"{where}: {name!r} has dims {dims} without a case (the run has no paired control); "
+                              "case applies to a run with control = true")
+        dims = dims[1:]
+    if dims != (model.axis,):
         per_axis = [n for n in model.variables if model.variable_dims(n, options) == (model.axis,)]
-        raise ConfigError(f"{where}: {name!r} has dims {model.variable_dims(name, options)}; an ensemble store "
-                          f"keeps (member, {model.axis}, time) variables: {', '.join(per_axis)}")
+        hint = "; or give the QoI case = 'stimulus' or 'control'" if dims[:1] == ("case",) else ""
+        raise ConfigError(f"{where}: {name!r} has dims {dims}; an ensemble store keeps (member, {model.axis}, time) "
+                          f"variables: {', '.join(per_axis)}{hint}")
 
 
 def _inputs(table: dict, model, n_units: int, where: str) -> dict[str, tuple[float, ...]]:
