@@ -4,7 +4,7 @@ through ``run_ensemble``, compiled), the surrogate's training time on it, its ev
 achievable R2 given the replicate noise floor, 90 % interval coverage). Prints a table, writes
 ``benchmarks/results/surrogate_throughput.json``.
 
-    OMP_NUM_THREADS=1 python benchmarks/surrogate_throughput.py [--members 256] [--duration 30] [--store PATH]
+    OMP_NUM_THREADS=1 python benchmarks/surrogate_throughput.py [--members 256] [--duration 8] [--store PATH]
 """
 
 from __future__ import annotations
@@ -24,13 +24,13 @@ from ngvu_torch.uq.surrogate import Surrogate, TrainConfig
 from _timing import elapsed
 
 SPEC = Path(__file__).resolve().parents[1] / "ensembles" / "surrogate_unit.toml"
-TARGETS = ["mean_radius", "dilation", "std_radius"]
+TARGETS = ["mean_radius", "dilation", "peak_dilation", "std_radius"]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--members", type=int, default=256)
-    ap.add_argument("--duration", type=float, default=None, help="s per member (default: the spec's 30 s)")
+    ap.add_argument("--duration", type=float, default=None, help="s per member (default: the spec's 8 s; at least 8)")
     ap.add_argument("--store", default="benchmarks/results/surrogate_unit.zarr",
                     help="store to (re)use; an existing one of the same spec is resumed, not rerun")
     ap.add_argument("--samples", type=int, default=100_000, help="surrogate evaluations in one batch")
@@ -39,12 +39,10 @@ def main() -> None:
 
     doc = tomllib.loads(SPEC.read_text())
     doc["members"], doc["out"] = args.members, args.store
-    if args.duration:
+    if args.duration:  # the QoI windows end at the run's end (the stimulus keeps its times)
         doc["duration_s"] = args.duration
         for q in doc["qoi"].values():
-            q["window_s"] = [min(q["window_s"][0], args.duration / 3), args.duration]
-            if "baseline_s" in q:
-                q["baseline_s"] = [min(q["baseline_s"][0], args.duration / 6), q["window_s"][0]]
+            q["window_s"] = [q["window_s"][0], args.duration]
     Path(args.store).parent.mkdir(parents=True, exist_ok=True)
     spec = load_spec(doc)
     t0 = time.perf_counter()

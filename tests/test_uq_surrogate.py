@@ -220,28 +220,25 @@ def test_bad_input_fails_before_work(fn, capsys):
     assert (fn / "notes.pt").read_text() == "not a checkpoint"
 
 
-@pytest.mark.skipif(not __import__("os").environ.get("NGVU_LONG"), reason="a unit ensemble of 128 members x 12 s "
-                    "(about 2.5 min of one core, compiled); run with NGVU_LONG=1 "
+@pytest.mark.skipif(not __import__("os").environ.get("NGVU_LONG"), reason="the unit design, 256 members x 8 s of 4 "
+                    "units with their paired control (about 5 min on 2 cores, compiled); run with NGVU_LONG=1 "
                     "(benchmarks/surrogate_throughput.py prints the same table)")
 def test_unit_surrogate_reaches_the_achievable_r2(tmp_path):
-    """The surrogate_unit.toml design at 128 members x 12 s: held-out R2 of the mean radius and of the
-    dilation >= 90 % of the R2 achievable given the replicate noise floor, within twice the standard error
-    of that estimate; the mean radius's achievable R2 must itself be substantial (> 0.4). Without a
-    stimulus the dilation is dominated by the astrocyte's spontaneous oscillation (achievable R2 near 0)."""
-    import tomllib
+    """ensembles/surrogate_unit.toml as shipped (128 points x 2 replicates), split 0.5 / 0.15 / 0.35 for a test split
+    of about 100 members: held-out R2 of the mean radius and of the dilation against the paired control >= 90 % of
+    the R2 achievable given the replicate noise floor, within twice the standard error of that estimate; both
+    achievable R2 must themselves be substantial (> 0.6). Measured 2026-12-24: 0.880 of 0.938 and 0.737 of 0.841.
+    Half the design is too few points for the dilation's steep rise with the train's rate (64 points: 0.53 of
+    0.80)."""
     from pathlib import Path
 
-    doc = tomllib.loads((Path(__file__).resolve().parents[1] / "ensembles" / "surrogate_unit.toml").read_text())
-    doc |= {"members": 128, "duration_s": 12.0, "out": str(tmp_path / "u.zarr")}
-    doc["qoi"]["mean_radius"]["window_s"] = doc["qoi"]["std_radius"]["window_s"] = [4.0, 12.0]
-    doc["qoi"]["dilation"] |= {"window_s": [4.0, 12.0], "baseline_s": [2.0, 4.0]}
-    spec = load_spec(doc)
-    run_ensemble(spec, progress=False)
-    sur, _ = Surrogate.train(spec.out, ["mean_radius", "dilation"], config=TrainConfig(hidden=(32, 32), patience=60),
-                             fractions=(0.5, 0.15, 0.35))
+    spec = load_spec(Path(__file__).resolve().parents[1] / "ensembles" / "surrogate_unit.toml",
+                     out=str(tmp_path / "u.zarr"))
+    run_ensemble(spec, progress=False, workers=2)
+    sur, _ = Surrogate.train(spec.out, ["mean_radius", "dilation"], fractions=(0.5, 0.15, 0.35))
     res, _ = evaluate(sur, spec.out, "test")
-    assert res["mean_radius"]["achievable_r2"] > 0.4
     for q in ("mean_radius", "dilation"):
+        assert res[q]["achievable_r2"] > 0.6, res[q]
         _reaches_achievable(res, q)
 
 
