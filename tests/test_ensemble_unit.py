@@ -146,6 +146,9 @@ def test_paired_control_shares_the_random_streams(tmp_path):
     assert both.radius.dims == ("member", "case", "unit", "time") and list(both.case.values) == ["stimulus", "control"]
     assert np.array_equal(both.radius.sel(case="stimulus").values, stim)
     assert np.array_equal(both.radius.sel(case="control").values, ctrl)
+    from ngvu_torch.cell.unit import UnitModel
+
+    assert "dilation_vs_control" not in UnitModel().default_record(None)  # a plain run records no response
 
 
 @pytest.mark.parametrize("edit, fragment", [

@@ -176,6 +176,10 @@ class UnitModel(_CellDriver):
         control = bool((options or {}).get("control"))
         return ("case", self.axis) if control and name not in RESPONSES else (self.axis,)
 
+    def default_record(self, params) -> tuple[str, ...]:
+        """Every variable but the responses against the control (they need ``control``)."""
+        return tuple(n for n in self.variables if n not in RESPONSES)
+
     def coords(self, request) -> dict:
         if not request.options.get("control"):
             return {}
