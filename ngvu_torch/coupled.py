@@ -78,7 +78,7 @@ from .errors import ConfigError
 from .integrate import splitting, status as st
 from .micro import driver as micro_driver
 from .micro.boundary import flow_boundary
-from .models import CASES, DriverBase, Observable
+from .models import CASES, DriverBase, Observable, add_responses, by_case, case_status
 from .units import PA_TO_MMHG, UM_TO_M
 
 NETWORK_VARIABLES = {
@@ -912,30 +912,15 @@ class CoupledModel(DriverBase):
                 x = get[n]()
             else:
                 x = got[base[n]]
-            out[n] = self._cases(state, x)
-        for n in names:
-            if n in RESPONSES:  # [M, cases, segment]: the stimulus run (case 0) against its control (case 1)
-                _, var, how = RESPONSES[n]
-                out[n] = how(out[var][:, 0], out[var][:, 1])
-        return {n: out[n] for n in names}
-
-    def _cases(self, state, x: torch.Tensor) -> torch.Tensor:
-        """``[cases * M, ...]`` -> ``[M, cases, ...]`` when the control runs along."""
-        if state.cases == 1:
-            return x
-        m = x.shape[0] // state.cases
-        return x.reshape(state.cases, m, *x.shape[1:]).transpose(0, 1)
+            out[n] = by_case(x, state.cases)
+        return {n: add_responses(out, names, RESPONSES)[n] for n in names}
 
     def status(self, state: CoupledState) -> torch.Tensor:
         code = self.micro.status(state.micro)
         if state.units is not None:
             v = state.units if self._opts["units"] == "vascular" else state.units.vascular
             code = st.merge(code, st.per_member(v.code, state.radius_um.shape[1]))
-        m = code.shape[0] // state.cases
-        out = code[:m]
-        for c in range(1, state.cases):
-            out = st.merge(out, code[c * m:(c + 1) * m])
-        return out
+        return case_status(code, state.cases)
 
     def coords(self, request) -> dict:
         net = self._network(request)

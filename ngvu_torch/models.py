@@ -29,6 +29,32 @@ from .errors import ConfigError
 CASES = ("stimulus", "control")  # the ``case`` dim of a run with its paired control (``control = true``)
 
 
+def by_case(x: torch.Tensor, cases: int) -> torch.Tensor:
+    """A batch of ``cases`` copies of the members, ``[cases * M, ...]`` -> ``[M, cases, ...]`` (unchanged for 1)."""
+    return x if cases == 1 else x.reshape(cases, -1, *x.shape[1:]).transpose(0, 1)
+
+
+def case_status(code: torch.Tensor, cases: int) -> torch.Tensor:
+    """Per-member status ``[M]`` from ``[cases * M]``: the merge of its cases (:func:`~ngvu_torch.integrate.status.merge`)."""
+    from .integrate import status as st
+
+    m = code.shape[0] // cases
+    out = code[:m]
+    for c in range(1, cases):
+        out = st.merge(out, code[c * m:(c + 1) * m])
+    return out
+
+
+def add_responses(out: dict, names, responses: dict) -> dict:
+    """``out`` with each response of ``names`` (``responses``: name -> (observable, variable, formula)) computed from
+    its variable ``[M, case, ...]``: the stimulus case (0) against the control (1)."""
+    for n in names:
+        if n in responses:
+            _, var, how = responses[n]
+            out[n] = how(out[var][:, 0], out[var][:, 1])
+    return out
+
+
 class Observable(NamedTuple):
     """A recordable quantity or input: its units and long name. Its dims after ``member`` are
     ``(driver.axis,)`` unless the driver's ``dims`` says otherwise (``time`` is appended by the recorder)."""

@@ -230,14 +230,19 @@ def test_unit_surrogate_reaches_the_achievable_r2(tmp_path):
     achievable R2 must themselves be substantial (> 0.6). Measured 2026-12-24: 0.880 of 0.938 and 0.737 of 0.841.
     Half the design is too few points for the dilation's steep rise with the train's rate (64 points: 0.53 of
     0.80)."""
+    _shipped_design_is_learnt(tmp_path, "surrogate_unit.toml", ["mean_radius", "dilation"])
+
+
+def _shipped_design_is_learnt(tmp_path, name: str, targets: list[str]) -> None:
+    """Run ``ensembles/<name>`` as shipped (2 workers), train the default surrogate on the split 0.5 / 0.15 / 0.35 and
+    check each target on the test split: achievable R2 > 0.6, and :func:`_reaches_achievable`."""
     from pathlib import Path
 
-    spec = load_spec(Path(__file__).resolve().parents[1] / "ensembles" / "surrogate_unit.toml",
-                     out=str(tmp_path / "u.zarr"))
+    spec = load_spec(Path(__file__).resolve().parents[1] / "ensembles" / name, out=str(tmp_path / "s.zarr"))
     run_ensemble(spec, progress=False, workers=2)
-    sur, _ = Surrogate.train(spec.out, ["mean_radius", "dilation"], fractions=(0.5, 0.15, 0.35))
+    sur, _ = Surrogate.train(spec.out, targets, fractions=(0.5, 0.15, 0.35))
     res, _ = evaluate(sur, spec.out, "test")
-    for q in ("mean_radius", "dilation"):
+    for q in targets:
         assert res[q]["achievable_r2"] > 0.6, res[q]
         _reaches_achievable(res, q)
 
@@ -257,13 +262,4 @@ def test_coupled_surrogate_learns_the_hyperemic_response(tmp_path):
     """ensembles/surrogate_coupled.toml as shipped: the region's peak and mean dilation against the paired control
     carry a learnable signal (achievable R2 > 0.6 on the test split) and the surrogate reaches 90 % of it
     (measured 2026-12-24: 0.909 of 0.947 and 0.879 of 0.891; the bounds 0.81 and 0.71)."""
-    from pathlib import Path
-
-    spec = load_spec(Path(__file__).resolve().parents[1] / "ensembles" / "surrogate_coupled.toml",
-                     out=str(tmp_path / "c.zarr"))
-    run_ensemble(spec, progress=False, workers=2)
-    sur, _ = Surrogate.train(spec.out, ["peak_dilation", "mean_dilation"], fractions=(0.5, 0.15, 0.35))
-    res, _ = evaluate(sur, spec.out, "test")
-    for q in ("peak_dilation", "mean_dilation"):
-        assert res[q]["achievable_r2"] > 0.6, res[q]
-        _reaches_achievable(res, q)
+    _shipped_design_is_learnt(tmp_path, "surrogate_coupled.toml", ["peak_dilation", "mean_dilation"])

@@ -35,7 +35,7 @@ import torch
 from ..compile_cache import StepCost, pays
 from ..errors import ConfigError
 from ..integrate import status as st
-from ..models import CASES, DriverBase, Observable
+from ..models import CASES, DriverBase, Observable, add_responses, by_case, case_status
 from ..params import load_params
 from . import synapse as syn_mod
 from . import vascular as vas_mod
@@ -193,32 +193,30 @@ class UnitModel(_CellDriver):
         if resp and not request.options.get("control"):
             raise ConfigError(f"record: {', '.join(resp)} compare the run with its paired control; they need the "
                               "option control = true")
-        if request.options.get("control") and not self._stimulus_names(params, request):
+        if request.options.get("control") and not self._stimulus(params, request):
             raise ConfigError("options: control = true needs a stimulus: set or sample a stimulus.* parameter away "
                               "from the preset's value (the control runs with the preset's)")
 
     @staticmethod
-    def _stimulus_names(params, request) -> list[str]:
-        """The ``stimulus.*`` parameters of ``request`` that may differ from the preset's values."""
+    def _stimulus(params, request) -> dict[str, float]:
+        """The ``stimulus.*`` parameters of ``request`` that may differ from the preset's values -> those values."""
         preset = load_params(("stimulus",), params.preset)
-        return [n for n in preset if n in request.per_member or n in request.per_unit
-                or params.value(n) != preset.value(n)]
+        return {n: preset.value(n) for n in preset if n in request.per_member or n in request.per_unit
+                or params.value(n) != preset.value(n)}
 
     def _cases(self, params, request):
         """The request of the batch: ``request`` itself, or with ``control`` its members twice (same ids: the same
         random streams), the second time with every ``stimulus.*`` parameter at the preset's value."""
         if not request.options.get("control"):
             return request
-        preset = load_params(("stimulus",), params.preset)
-        stim = self._stimulus_names(params, request)
         m, n = request.members, request.n_units
         per_unit = {}
-        for name in stim:  # [2M, n]: the requested values, then the preset's
+        for name, control in self._stimulus(params, request).items():  # [2M, n]: the requested values, the preset's
             v = request.per_unit.get(name)
             if v is None:
-                v = request.per_member[name][:, None] if name in request.per_member else torch.tensor(params.value(name))
-                v = torch.as_tensor(v, dtype=torch.float64).expand(m, n)
-            per_unit[name] = torch.cat([v, torch.full((m, n), preset.value(name), dtype=torch.float64)])
+                col = request.per_member.get(name)
+                v = (col[:, None] if col is not None else torch.tensor(params.value(name))).to(torch.float64).expand(m, n)
+            per_unit[name] = torch.cat([v, torch.full((m, n), control, dtype=torch.float64)])
         for name, v in request.per_unit.items():
             per_unit.setdefault(name, v.repeat(2, 1))
         per_member = {k: v.repeat(2) for k, v in request.per_member.items() if k not in per_unit}
@@ -319,21 +317,12 @@ class UnitModel(_CellDriver):
         wanted = list(dict.fromkeys(RESPONSES[n][1] if n in RESPONSES else n for n in names))
         out = self._observe_vascular(state.vascular, wanted)
         out |= self.synapse.observe(state.synapse, [n for n in wanted if n in syn_mod.VARIABLES])
-        if state.cases == 2:  # [2M, n] -> [M, case, n]
-            out = {n: x.reshape(2, -1, *x.shape[1:]).transpose(0, 1) for n, x in out.items()}
-        for n in names:
-            if n in RESPONSES:
-                _, var, how = RESPONSES[n]
-                out[n] = how(out[var][:, 0], out[var][:, 1])
+        out = add_responses({n: by_case(x, state.cases) for n, x in out.items()}, names, RESPONSES)
         return {n: out[n] for n in names}
 
     def status(self, state: UnitState) -> torch.Tensor:
-        """Per member; with the control, the worse of its two cases."""
-        code = st.per_member(state.vascular.code, state.vascular.n_units)
-        if state.cases == 2:
-            m = code.shape[0] // 2
-            code = st.merge(code[:m], code[m:])
-        return code
+        """Per member; with the control, the merge of its two cases."""
+        return case_status(st.per_member(state.vascular.code, state.vascular.n_units), state.cases)
 
 
 class VascularModel(_CellDriver):

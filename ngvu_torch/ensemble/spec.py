@@ -338,7 +338,7 @@ def load_spec(source, *, members: int | None = None, chunk_size: int | None = No
     per: dict[str, dict] = {"member": {}, "unit": {}}
     for p in pspecs:  # the sampled parameters at their nominal values: their names for the model's checks
         v = params.value(p.name)
-        per[p.per][p.name] = torch.tensor([v]) if p.per == "member" else torch.full((1, n_units), v)
+        per[p.per][p.name] = torch.full((1,) if p.per == "member" else (1, n_units), v, dtype=torch.float64)
     probe = RunRequest(member_ids=torch.arange(1), n_units=n_units, duration_s=duration, record=read,
                        record_dt_ms=record_dt, seed=seed, dt_ms=dt_ms, options=options, per_member=per["member"],
                        per_unit=per["unit"])
