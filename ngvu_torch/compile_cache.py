@@ -49,8 +49,8 @@ import torch
 ENV = "TORCHINDUCTOR_CACHE_DIR"
 SCALAR_CPP = {"cpp.simdlen": 1}  # inductor options of the synapse's interval loops: scalar C++ (module docstring)
 # graphs dynamo keeps per compiled function (its default: 8): one per batch width and state rank, and the
-# steppers gather their moving columns into widths 64 x 4^j below the batch's (a batch of 16384 also steps
-# 4096, 1024, 256 and 64 wide; the vascular rhs has two ranks), beyond which it would silently run eagerly
+# steppers gather their moving columns into widths 32 x 4^j below the batch's (a batch of 16384 also steps
+# 8192, 2048, 512, 128 and 32 wide; the vascular rhs has two ranks), beyond which it would silently run eagerly
 RECOMPILE_LIMIT = 64
 _failed: str | None = None  # why compiling failed in this process; then every compiled function runs eagerly
 
@@ -112,9 +112,10 @@ class StepCost:
     per_column: float
 
     def __call__(self, batch: int) -> float:
-        """The cost at ``batch`` columns, padded to a multiple of 64 like the stepper pads them."""
-        width = -(-batch // 64) * 64
-        return self.fixed + self.per_column * width
+        """The cost at ``batch`` columns, padded like the steppers pad them (:func:`ngvu_torch.workers.padded`)."""
+        from .workers import padded
+
+        return self.fixed + self.per_column * padded(batch)
 
 
 def pays(eager_s: float, compiled_s: float, compile_s: float) -> bool:

@@ -83,6 +83,7 @@ class RunRequest:
     options: dict[str, Any] = field(default_factory=dict)  # model options (validated by the driver)
     compile: bool = False
     network: Any = None  # the resolved network of the drivers that take one (``layout``), else None
+    unit_offset: int = 0  # global index of the first unit: a part of a run split by unit (ngvu_torch.workers)
 
     @property
     def members(self) -> int:

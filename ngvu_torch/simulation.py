@@ -110,8 +110,9 @@ def simulate(model: str, *, preset: str = "paper", members=1, n_units: int | Non
     (default the model's); ``overrides``: ``{"astrocyte.v_beta": 0.3}``; ``per_member``/``per_unit``:
     parameter values ``[members]``/``[members, n_units]``; ``inputs``: model inputs (scalar,
     ``[n_units]`` or ``[members, n_units]``); ``options``: model options (e.g. ``{"noise": False}``);
-    ``compile``: ``"auto"`` (the CLI's rule), True or False; ``workers``: processes the members are split
-    across, or ``"auto"`` (every core where it pays; :mod:`ngvu_torch.workers`; the same results bitwise). Bad input raises
+    ``compile``: ``"auto"`` (the CLI's rule), True or False; ``workers``: processes the run is split across
+    (by member, or by unit for the cell models with fewer members), or ``"auto"`` (every core where it pays;
+    :mod:`ngvu_torch.workers`; the same results bitwise). Bad input raises
     :class:`~ngvu_torch.errors.ConfigError` before any work.
     """
     from .outputs import run_dataset

@@ -1,18 +1,24 @@
-"""Every core: a run's members split across worker processes (``--workers`` of ``ngvu cell`` and ``ngvu run``;
-the ensemble runner uses its dask path, :mod:`ngvu_torch.ensemble.distributed`).
+"""Every core: a run split across worker processes (``--workers`` of ``ngvu cell`` and ``ngvu run``; the ensemble
+runner uses its dask path, :mod:`ngvu_torch.ensemble.distributed`).
 
-The members of a request are cut into contiguous parts, one per worker; each part is a request of its own
-(its global member ids, its rows of the per-member and per-unit parameters and inputs) that a spawned
-process records with :func:`ngvu_torch.simulation.run`, padded to 64 columns and stepping on one thread
-like any run, and the parts are joined along ``member`` (the records, the driver's extras and, through
-``driver.join_run_attrs``, its run attributes; ``driver.part_options`` may change a part's options, e.g. so
-that one part writes the VTK series). Random numbers depend on (seed, global member id,
-unit, step, stream) only, so the joined result equals the one-process run bitwise (same device and dtype,
-same compile choice, which the caller resolves once for the whole run).
+A run with members for every worker is cut into contiguous parts of members; each part is a request of its own
+(its global member ids, its rows of the per-member and per-unit parameters and inputs). A run with fewer members
+than workers, of a driver whose units are independent of each other (``driver.independent_units``: the cell
+models, not the coupled one), is cut into contiguous parts of units instead (each part: every member, its units'
+columns, ``unit_offset`` its first global unit), where that makes every part's padded batch narrower than the
+whole run's (:func:`unit_parts`; e.g. one member of 50 brain99 units: two parts of 25 units, 32 columns each
+instead of 64). A spawned process records each part with :func:`ngvu_torch.simulation.run`, padded to a
+multiple of :data:`~ngvu_torch.integrate.splitting.PAD` columns and stepping on one thread like any run, and the
+parts are joined along ``member`` or the unit axis (the records, the statuses, the driver's extras and, through
+``driver.join_run_attrs``, its run attributes; ``driver.part_options`` may change a part's options, e.g. so that
+one part writes the VTK series). Random numbers depend on (seed, global member id, global unit, step, stream)
+only, and a column's arithmetic does not depend on its batch position or width, so the joined result equals the
+one-process run bitwise (same device and dtype, same compile choice, which the caller resolves once for the whole
+run).
 
-Default (:func:`default_workers`): every core this process may use, at most one worker per member, and one
-process where the run is too short for the start of a worker (importing torch, building the state:
-:data:`WORKER_START_S`) to pay.
+Default (:func:`default_workers`): every core this process may use, at most as many workers as parts
+(:func:`max_parts`), and one process where the run is too short for the start of a worker (importing torch,
+building the state: :data:`WORKER_START_S`) to pay.
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ import numpy as np
 import torch
 
 from .errors import ConfigError
+from .integrate import status as st
+from .integrate.splitting import PAD
 from .models import RunResult
 
 # start of one spawned worker (import torch and ngvu_torch, build the state), measured on the project's
@@ -50,8 +58,8 @@ def check_workers(value, what: str = "--workers") -> int:
 
 
 def default_workers(parts: int, expected_s: float | None) -> int:
-    """Every core, at most ``parts`` (members or chunks); 1 where ``expected_s`` (the expected one-process run
-    time, s; None: unknown) is below :data:`WORKER_START_S`."""
+    """Every core, at most ``parts`` (:func:`max_parts`, or chunks); 1 where ``expected_s`` (the expected
+    one-process run time, s; None: unknown) is below :data:`WORKER_START_S`."""
     if expected_s is None or expected_s < WORKER_START_S:
         return 1
     return max(1, min(available_cores(), parts))
@@ -66,6 +74,29 @@ def split(n: int, parts: int) -> list[slice]:
     return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
+def unit_parts(driver, request, workers: int) -> int:
+    """The parts (at most ``workers``) that ``request``'s units split into: 1 unless the driver's units are
+    independent (``driver.independent_units``) and the request has fewer members than ``workers``; else the most
+    parts for which each part's padded batch (members x its units) is narrower than the whole run's."""
+    if request.members >= workers or not getattr(driver, "independent_units", False):
+        return 1
+    whole = padded(request.members * request.n_units)
+    return max((w for w in range(2, min(workers, request.n_units) + 1)
+                if padded(request.members * -(-request.n_units // w)) < whole), default=1)
+
+
+def padded(columns: int) -> int:
+    """Batch width of ``columns`` padded to a multiple of :data:`~ngvu_torch.integrate.splitting.PAD`."""
+    return -(-columns // PAD) * PAD
+
+
+def max_parts(driver, request) -> int:
+    """The most parts ``request`` can usefully split into on this machine: its members, or for a compiled run
+    its units' parts (:func:`unit_parts`) where those are more. An eager step is dispatch-bound, its cost about
+    the same at 32 and 64 columns (docs/unit.md), so an eager run split by unit would only add worker starts."""
+    return max(request.members, unit_parts(driver, request, available_cores()) if request.compile else 1)
+
+
 def part_request(request, sl: slice, progress: bool):
     """The request of members ``sl`` of ``request``: their ids and their rows of every per-member table."""
     def rows(table):
@@ -73,6 +104,16 @@ def part_request(request, sl: slice, progress: bool):
 
     return replace(request, member_ids=request.member_ids[sl], per_member=rows(request.per_member),
                    per_unit=rows(request.per_unit), inputs=rows(request.inputs), progress=progress)
+
+
+def unit_part_request(request, sl: slice, progress: bool):
+    """The request of units ``sl`` of every member of ``request``: their columns of every per-unit table, their
+    global index (``unit_offset``, the random streams)."""
+    def cols(table):  # per-unit tables [members, n_units]; per-member inputs [members] as they are
+        return {k: v[:, sl] if v.dim() == 2 else v for k, v in table.items()}
+
+    return replace(request, n_units=sl.stop - sl.start, unit_offset=request.unit_offset + sl.start,
+                   per_unit=cols(request.per_unit), inputs=cols(request.inputs), progress=progress)
 
 
 def _run_part(model: str, params, request) -> RunResult:
@@ -88,18 +129,30 @@ def run_split(driver, params, request, workers: int) -> RunResult:
     (the progress bar is the first part's); the parts' records joined along ``member``."""
     from .simulation import run
 
-    parts = split(request.members, workers)
+    n_unit_parts = unit_parts(driver, request, workers)
+    by_unit = n_unit_parts > 1
+    parts = split(request.n_units, n_unit_parts) if by_unit else split(request.members, workers)
     if len(parts) < 2:
         return run(driver, params, request)
     part_options = getattr(driver, "part_options", lambda options, first: options)  # e.g. one VTK writer
-    requests = [replace(part_request(request, sl, request.progress and i == 0),
-                        options=part_options(request.options, i == 0)) for i, sl in enumerate(parts)]
+    cut = unit_part_request if by_unit else part_request
+    requests = [replace(cut(request, sl, request.progress and i == 0), options=part_options(request.options, i == 0))
+                for i, sl in enumerate(parts)]
     with ProcessPoolExecutor(len(parts), mp_context=multiprocessing.get_context("spawn")) as pool:
         results = list(pool.map(_run_part, [driver.name] * len(parts), [params] * len(parts), requests))
     join_attrs = getattr(driver, "join_run_attrs", lambda attrs: attrs[0])
-    return RunResult(time_s=results[0].time_s,
-                     variables={n: torch.cat([r.variables[n] for r in results]) for n in results[0].variables},
-                     status=torch.cat([r.status for r in results]), extra=join_extras([r.extra for r in results]),
+    if by_unit:
+        variables = {n: torch.cat([r.variables[n] for r in results],
+                                  dim=1 + driver.variable_dims(n, request.options).index(driver.axis))
+                     for n in results[0].variables}
+        if any(r.extra for r in results):
+            raise ValueError(f"model {driver.name} split by unit has extras: they cannot be joined by unit")
+        status = st.per_member(torch.stack([r.status for r in results], dim=1).reshape(-1), len(results))
+        extra = {}
+    else:
+        variables = {n: torch.cat([r.variables[n] for r in results]) for n in results[0].variables}
+        status, extra = torch.cat([r.status for r in results]), join_extras([r.extra for r in results])
+    return RunResult(time_s=results[0].time_s, variables=variables, status=status, extra=extra,
                      extra_coords=results[0].extra_coords, attrs=join_attrs([r.attrs for r in results]))
 
 
@@ -130,7 +183,7 @@ def expected_run_s(driver, params, request) -> float | None:
 
 
 def resolve_workers(value, driver, params, request) -> int:
-    """``workers = "auto" | N``: ``auto`` is :func:`default_workers` over the request's members."""
+    """``workers = "auto" | N``: ``auto`` is :func:`default_workers` over the request's parts (:func:`max_parts`)."""
     if value == "auto":
-        return default_workers(request.members, expected_run_s(driver, params, request))
+        return default_workers(max_parts(driver, request), expected_run_s(driver, params, request))
     return check_workers(value, "workers =")

@@ -16,6 +16,7 @@ from ngvu_torch import compile_cache
 from ngvu_torch.cell import synapse as syn_mod
 from ngvu_torch.cell import vascular as vas_mod
 from ngvu_torch.cell.unit import UnitModel
+from ngvu_torch.integrate.splitting import PAD
 from ngvu_torch.models import RunRequest
 from ngvu_torch.params import load_params
 
@@ -84,8 +85,8 @@ def test_auto_rule_follows_the_step_count_and_the_batch():
     # the seed step (0.01 ms) takes twice the steps for the same duration
     d = round(0.7 * n_even) * dt * 1e-3
     assert not m.auto_compile(ps, _request(1, d)) and m.auto_compile(ps, _request(1, d, dt_ms=0.01))
-    # the costs count padded columns: 1 and 64 members cost the same, 65 more
-    assert syn_mod.EAGER_STEP(1) == syn_mod.EAGER_STEP(64) < syn_mod.EAGER_STEP(65)
+    # the costs count padded columns: 1 and PAD (32) members cost the same, 33 more
+    assert syn_mod.EAGER_STEP(1) == syn_mod.EAGER_STEP(PAD) < syn_mod.EAGER_STEP(PAD + 1)
     assert compile_cache.pays(10.0, 1.0, 8.0) and not compile_cache.pays(10.0, 3.0, 8.0)
 
 
@@ -114,7 +115,7 @@ def test_cache_goes_to_the_user_cache_unless_the_user_set_it(tmp_path, monkeypat
 
 
 def test_enable_keeps_a_graph_per_gathered_width(tmp_path, monkeypatch):
-    """A batch of 16384 steps its moving columns 4096, 1024, 256 and 64 wide as well, each width a graph of its own
+    """A batch of 16384 steps its moving columns 8192, 2048, 512, 128 and 32 wide as well, each width a graph of its own
     (two state ranks for the vascular rhs): enable() raises dynamo's limit of graphs per function (default 8),
     beyond which dynamo would silently run the function eagerly; it never lowers a larger limit."""
     import torch._dynamo.config as dynamo_config

@@ -1,4 +1,7 @@
-"""Issue 15, every core: members split across worker processes give the one-process result bitwise."""
+"""Issue 15, every core: a run split across worker processes (by member or by unit) gives the one-process result
+bitwise."""
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -43,3 +46,24 @@ def test_default_workers_use_every_core_only_where_it_pays(monkeypatch):
     with pytest.raises(ConfigError, match=r"--workers 3: allowed an integer from 1 to 2"):
         workers.check_workers(3)
     assert main(["cell", "--workers", "0", "--out", "x.zarr"]) == 2
+
+
+def test_one_member_split_by_unit_equals_one_process_bitwise():
+    """One member of 40 units on two workers: two parts of 20 units (32 columns each, the whole run 64), each with its
+    global units' random streams; with the paired control (a case dim before the unit axis) and its response."""
+    from ngvu_torch.models import get_model
+    from ngvu_torch.simulation import simulate
+
+    req = RunRequest(member_ids=torch.tensor([3]), n_units=40, duration_s=0.05, record=(), record_dt_ms=50.0)
+    assert workers.unit_parts(get_model("unit"), req, 2) == 2
+    assert workers.unit_parts(get_model("coupled"), req, 2) == 1  # coupled units: one process
+    assert workers.unit_parts(get_model("unit"), replace(req, n_units=10), 2) == 1  # 32 columns either way
+    assert workers.unit_parts(get_model("unit"), replace(req, member_ids=torch.tensor([3, 4])), 2) == 1  # by member
+    kw = dict(members=[3], n_units=40, duration_s=0.1, compile=False, options={"control": True},
+              overrides={"stimulus.glu_period": 25.0}, inputs={"radius_um": torch.linspace(3.0, 6.0, 40)})
+    record = ["radius", "ca_astro", "h_astro", "release_events_glu", "dilation_vs_control"]
+    one, two = (simulate("unit", record=record, workers=w, **kw) for w in (1, 2))
+    assert one.sizes == two.sizes and one.radius.dims == ("member", "case", "unit", "time")
+    for name in [*record, "status"]:
+        assert np.array_equal(one[name].values, two[name].values, equal_nan=True), name
+    assert not np.array_equal(one.h_astro.values[0, 0, 0], one.h_astro.values[0, 0, 20])  # units' own streams

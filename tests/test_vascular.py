@@ -156,9 +156,10 @@ def test_paper_rest_is_found_once_per_distinct_unit(monkeypatch):
 
 def test_substeps_gather_the_moving_columns_bitwise(monkeypatch):
     """ros2_adaptive gathers the columns still moving into a narrower batch once they fit a quarter of it: in a
-    batch of 256 where 8 units get a Ca/glutamate step (many substeps) the later substeps run 64 wide, and every
-    column is bitwise the same column stepped in a batch of 64 (where nothing can be gathered)."""
+    batch of 256 where 8 units get a Ca/glutamate step (many substeps) the later substeps run PAD (32) wide, and
+    every column is bitwise the same column stepped in a batch of 32 (where nothing can be gathered)."""
     import ngvu_torch.integrate.implicit as imp
+    from ngvu_torch.integrate.splitting import PAD
 
     v, p = block("paper")
     y = v.init_state(p, torch.full((256,), 3.0, dtype=torch.float64))
@@ -169,10 +170,10 @@ def test_substeps_gather_the_moving_columns_bitwise(monkeypatch):
     step = imp.ros2_step
     monkeypatch.setattr(imp, "ros2_step", lambda f, z, h: widths.append(z.shape[1]) or step(f, z, h))
     wide = v.step(y, p, {"ca_astro": ca, "glu_cleft": glu}, 0.05)
-    assert widths[0] == 256 and 64 in widths and widths.count(256) < len(widths) / 2
-    for c in range(0, 256, 64):
-        part = v.step(y[:, c:c + 64], p, {"ca_astro": ca[c:c + 64], "glu_cleft": glu[c:c + 64]}, 0.05)
-        assert torch.equal(wide[:, c:c + 64], part), c
+    assert widths[0] == 256 and PAD in widths and widths.count(256) < len(widths) / 2
+    for c in range(0, 256, PAD):
+        part = v.step(y[:, c:c + PAD], p, {"ca_astro": ca[c:c + PAD], "glu_cleft": glu[c:c + PAD]}, 0.05)
+        assert torch.equal(wide[:, c:c + PAD], part), c
     assert not torch.equal(wide[:, 0], wide[:, 1])
 
 

@@ -658,6 +658,7 @@ class SynapseModel(DriverBase):
     variables = VARIABLES
     record_dt_ms = 1.0
     grain_name = "--dt"
+    independent_units = True  # a run may be split by unit (ngvu_torch.workers)
 
     def build(self, params, **option_changes) -> Synapse:
         return Synapse(params, options_for(params.preset, **option_changes))
@@ -708,7 +709,8 @@ class SynapseModel(DriverBase):
             # width; eager keeps the shared table (its steps dispatch ~12 % faster with [1]-wide parameter rows)
             p = p.expand(-1, y.shape[1]).contiguous()
         keys = splitting.pad_columns(
-            rng.stream_keys(request.seed, request.member_ids.to(dev), n_units, syn.n_streams), batch)
+            rng.stream_keys(request.seed, request.member_ids.to(dev), n_units, syn.n_streams, request.unit_offset),
+            batch)
         lo, hi = SCHEMA.bounds(dtype, dev)
         stepper = syn.stepper(dt, request.compile)
         return SynapseState(syn, stepper, y, p, keys, lo, hi, torch.zeros(y.shape[1], dtype=torch.int8, device=dev),

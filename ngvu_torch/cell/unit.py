@@ -106,6 +106,7 @@ def _windows(duration_s: float) -> int:
 
 class _CellDriver(DriverBase):
     axis = "unit"
+    independent_units = True  # no unit reads another's state: a run may be split by unit (ngvu_torch.workers)
     inputs = INPUTS
     record_dt_ms = SLOW_DT_MS
     grain_name = "the vascular exchange step"

@@ -36,8 +36,9 @@ def add_arguments(p) -> None:
     p.add_argument("--members", type=int, default=1,
                    help=f"stochastic members (global ids 0 .. M-1, each --units units), 1 ... {MAX_UNITS:.0e} "
                         "members x units (default 1)")
-    p.add_argument("--workers", type=int, help="processes the members are split across, 1 ... the cores (default: "
-                   "every core, at most one per member, where the run is long enough to pay for starting them)")
+    p.add_argument("--workers", type=int, help="processes the run is split across, 1 ... the cores: its members, or "
+                   "with fewer members than workers its units (default: every core, where the run is long enough to "
+                   "pay for starting them; the same results bitwise)")
     p.add_argument("--plot", action="store_true", help="PNGs of the radius and Ca traces next to the store")
 
 

@@ -36,11 +36,13 @@ def _fold(h: torch.Tensor, v) -> torch.Tensor:
     return mix32(h ^ ((v >> 32) & _M32) ^ _GOLDEN)
 
 
-def stream_keys(seed: int, member_ids: torch.Tensor, n_units: int, n_streams: int) -> torch.Tensor:
-    """Keys ``[n_streams, members * n_units]`` (int64), one per (seed, member, unit, stream)."""
+def stream_keys(seed: int, member_ids: torch.Tensor, n_units: int, n_streams: int,
+                unit_offset: int = 0) -> torch.Tensor:
+    """Keys ``[n_streams, members * n_units]`` (int64), one per (seed, member, unit, stream); the units are the
+    global units ``unit_offset .. unit_offset + n_units - 1`` (a part of a run split by unit)."""
     dev = member_ids.device
     member = member_ids.to(torch.int64).repeat_interleave(n_units)
-    unit = torch.arange(n_units, dtype=torch.int64, device=dev).repeat(member_ids.numel())
+    unit = torch.arange(unit_offset, unit_offset + n_units, dtype=torch.int64, device=dev).repeat(member_ids.numel())
     h = _fold(torch.full_like(member, 0x243F6A88), int(seed))
     h = _fold(h, member)
     h = _fold(h, unit)
