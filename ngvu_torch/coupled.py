@@ -1162,6 +1162,7 @@ def calibrate(v, tape: SynapseTape, target_um: torch.Tensor, cases: int, info: d
     code = st.merge(v.code.clone(), tape.code.repeat(cases).to(dev))
     for j in range(1 + (feedback.replays if feedback is not None else 0)):
         y, net = v.y.clone(), v.net_inputs
+        substeps = vas_mod.FirstSubsteps()  # as the run's, from its first window
         micro = feedback.start() if j else None
         r_sum = torch.zeros(y.shape[1], dtype=torch.float64, device=dev)
         for k in range(n_win):
@@ -1171,7 +1172,7 @@ def calibrate(v, tape: SynapseTape, target_um: torch.Tensor, cases: int, info: d
                 shape = micro.radii.shape
                 net = {n: x.reshape(-1).to(device=dev, dtype=dtype) for n, x in fed.at(y[i_r].reshape(shape)).items()}
             u = {"ca_astro": tile(drive["ca_astro"][k]), "glu_cleft": tile(drive["glu_cleft"][k])}
-            y, replay_code = v.vas.advance(y, v.p, u | net, SLOW_DT_S, replay_code if k else code)
+            y, replay_code = v.vas.advance(y, v.p, u | net, SLOW_DT_S, replay_code if k else code, substeps)
             r_sum += y[i_r].double()
         code = st.merge(code, replay_code)
         ratio = target / (r_sum / n_win)

@@ -67,9 +67,9 @@ def _unit_windows(monkeypatch, preset, over, req):
     seen = []
     advance = Vascular.advance
 
-    def spy(self, y, p, inputs, dt_s, status):
+    def spy(self, y, p, inputs, dt_s, status, substeps=None):
         seen.append((float(inputs["glu_cleft"][0]), float(inputs["ca_astro"][0])))
-        return advance(self, y, p, inputs, dt_s, status)
+        return advance(self, y, p, inputs, dt_s, status, substeps)
 
     monkeypatch.setattr(Vascular, "advance", spy)
     unit = UnitModel().run(load_params(SUBMODELS, preset, over),

@@ -177,6 +177,41 @@ def test_substeps_gather_the_moving_columns_bitwise(monkeypatch):
     assert not torch.equal(wide[:, 0], wide[:, 1])
 
 
+def test_first_substeps_carried_window_to_window(monkeypatch):
+    """Each window's first trial substep is the previous window's first accepted one (FirstSubsteps): through
+    windows of changing mean glutamate (each starts a transient of neuronal Ca) they take fewer substeps than with
+    the whole window as first trial, every state agrees with that path within the step rule's tolerance (rtol 1e-3
+    of the local error; measured 2.3e-5 relative), and a column stepped alone with its own memory equals it in the
+    batch, bitwise."""
+    import ngvu_torch.integrate.implicit as imp
+    from ngvu_torch.cell.vascular import FirstSubsteps
+
+    v, p = block("paper")
+    y0 = v.init_state(p, torch.linspace(2.5, 4.5, 8, dtype=torch.float64))
+    calls = []
+    step = imp.ros2_step
+    monkeypatch.setattr(imp, "ros2_step", lambda f, z, h: calls.append(1) or step(f, z, h))
+
+    def run(cols, memory):
+        y, code, subs = y0[:, cols], torch.zeros(len(cols), dtype=torch.int8), FirstSubsteps() if memory else None
+        for w in range(12):
+            glu = torch.full((len(cols),), 1e-3 * ((7 * w) % 5), dtype=torch.float64)  # window means of 0-4 uM
+            ca = torch.full((len(cols),), 0.1, dtype=torch.float64)
+            y, code = v.advance(y, p, {"ca_astro": ca, "glu_cleft": glu}, 0.05, code, subs)
+        return y, code
+
+    calls.clear()
+    fresh, _ = run(list(range(8)), False)
+    n_fresh = len(calls)
+    calls.clear()
+    carried, code = run(list(range(8)), True)
+    n_carried = len(calls)
+    assert (code == st.OK).all() and n_carried < 0.8 * n_fresh, (n_carried, n_fresh)  # measured 88 / 131
+    assert torch.allclose(carried, fresh, rtol=1e-3, atol=1e-6)
+    alone, _ = run([5], True)
+    assert torch.equal(alone[:, 0], carried[:, 5])
+
+
 def test_paper_bursts_dilate_and_recover():
     """Paper preset, 300 s with a 10-s astrocytic Ca/glutamate burst every 120 s (0.1 -> 0.2 uM, 10 uM):
     every burst dilates the vessel (> 2 %), the radius returns to the segment radius within 1 % before

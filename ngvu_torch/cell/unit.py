@@ -28,7 +28,7 @@ the noise both cases share cancels in them, which is what makes a stimulus respo
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -78,6 +78,7 @@ class VascularState:
     n_units: int
     windows: int = 0  # exchange windows taken
     protocol: vas_mod.DormannsProtocol | None = None  # the vascular-only stimulus
+    substeps: vas_mod.FirstSubsteps = field(default_factory=vas_mod.FirstSubsteps)  # carried window to window
 
     @property
     def time_s(self) -> float:
@@ -309,7 +310,7 @@ class UnitModel(_CellDriver):
     @staticmethod
     def vascular_window(v: VascularState, u: dict[str, torch.Tensor]) -> None:
         """One exchange window of the vascular block with the synapse outputs ``u`` and the held network inputs."""
-        v.y, v.code = v.vas.advance(v.y, v.p, u | v.net_inputs, SLOW_DT_S, v.code)
+        v.y, v.code = v.vas.advance(v.y, v.p, u | v.net_inputs, SLOW_DT_S, v.code, v.substeps)
         v.windows += 1
 
     def observe(self, state: UnitState, names) -> dict[str, torch.Tensor]:
@@ -345,7 +346,8 @@ class VascularModel(_CellDriver):
         self._hold(state, inputs)
         for _ in range(_windows(duration_s)):
             u = state.protocol.window(state.time_s, SLOW_DT_S, state.y[0])
-            state.y, state.code = state.vas.advance(state.y, state.p, u | state.net_inputs, SLOW_DT_S, state.code)
+            state.y, state.code = state.vas.advance(state.y, state.p, u | state.net_inputs, SLOW_DT_S, state.code,
+                                                    state.substeps)
             state.windows += 1
         return state
 

@@ -32,6 +32,7 @@ that the resting radius equals ``radius_um``; ``seed`` starts from the authors' 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -95,6 +96,15 @@ OBSERVABLES = {
 
 
 _COMPILED_RHS: dict = {}  # (preset, parameter names) -> compiled right-hand side
+
+
+@dataclass
+class FirstSubsteps:
+    """Each column's first accepted ROS2 substep (s) of the last window, the first trial substep of the next
+    (:func:`~ngvu_torch.integrate.implicit.ros2_adaptive`'s ``h0``): held by a caller that steps window after
+    window (the unit's state), ``[padded batch]``; None before the first window (trial: the whole window)."""
+
+    h: torch.Tensor | None = None
 
 
 class Vascular:
@@ -207,20 +217,22 @@ class Vascular:
         return torch.stack([d[n].expand(y.shape[1:]) for n in SCHEMA.names])
 
     def step(self, y, p, inputs=None, dt_s: float = 0.05, clamp_radius: bool = False, rtol: float | None = None,
-             hold_no=None):
+             hold_no=None, substeps: FirstSubsteps | None = None):
         """One L-stable ROS2 step of ``dt_s`` seconds with the inputs held (time-averaged) over it.
 
         Columns whose ROS2 error estimate exceeds ``rtol`` (default :attr:`rtol`, relative to
         |y| + :attr:`floor` in state units) or that would leave their physical range take shorter
         substeps (:func:`ngvu_torch.integrate.implicit.ros2_adaptive`). ``clamp_radius`` holds R fixed;
-        ``hold_no`` (bool ``[batch]``) holds Ca_n and nNOS of those columns. The batch is padded to a
+        ``hold_no`` (bool ``[batch]``) holds Ca_n and nNOS of those columns; ``substeps`` (:class:`FirstSubsteps`)
+        gives each column's first trial substep and takes this step's first accepted ones. The batch is padded to a
         multiple of :data:`~ngvu_torch.integrate.splitting.PAD` columns (every column through the same
         vectorised kernel path), so a column's result does not depend on the batch size (chunk invariance)."""
         batch = y.shape[1]
         if batch % PAD:
             pad = lambda x: pad_columns(x, batch) if torch.is_tensor(x) and x.dim() else x  # noqa: E731
             u = {k: pad(torch.as_tensor(v)) for k, v in (inputs or {}).items()} or None
-            out = self.step(pad(y), pad(p), u, dt_s, clamp_radius, rtol, None if hold_no is None else pad(hold_no))
+            out = self.step(pad(y), pad(p), u, dt_s, clamp_radius, rtol, None if hold_no is None else pad(hold_no),
+                            substeps)
             return out[:, :batch]
         rtol = self.rtol if rtol is None else rtol
         u = self._inputs(p, inputs)
@@ -248,11 +260,16 @@ class Vascular:
             ratio = torch.where(self.status(y1) == st.OK, ratio, torch.full_like(ratio, math.inf))
             return torch.where(self.status(y0) == st.OK, ratio, torch.zeros_like(ratio))
 
+        h0 = substeps.h if substeps is not None and substeps.h is not None and substeps.h.shape[0] == width else None
         if isinstance(self._rhs, CompileOrEager):  # compiled: its graph was traced outside inference mode
-            return ros2_adaptive(f, y, dt_s, error_ratio)
-        with torch.inference_mode():  # eager: ~25 % less dispatch, the same bits (splitting.plain)
-            y1 = ros2_adaptive(f, y, dt_s, error_ratio)
-        return plain(y1)[0]
+            y1, first = ros2_adaptive(f, y, dt_s, error_ratio, h0=h0)
+        else:
+            with torch.inference_mode():  # eager: ~25 % less dispatch, the same bits (splitting.plain)
+                y1, first = ros2_adaptive(f, y, dt_s, error_ratio, h0=h0)
+            y1, first = plain(y1, first)
+        if substeps is not None:
+            substeps.h = first
+        return y1
 
     def status(self, y):
         """Per-column status codes (:mod:`ngvu_torch.integrate.status`) of ``y``: non-finite, out of the
@@ -263,20 +280,24 @@ class Vascular:
         pole = (y[SCHEMA.idx["ca_n"]] <= self.ca_n_pole) & (code == st.OK)
         return torch.where(pole, torch.full_like(code, st.NO_POLE), code)
 
-    def advance(self, y, p, inputs, dt_s, status):
-        """Step, then freeze every column with a fatal status (its state stays at the last good value).
+    def advance(self, y, p, inputs, dt_s, status, substeps: FirstSubsteps | None = None):
+        """Step, then freeze every column with a fatal status (its state stays at the last good value);
+        ``substeps``: the first substeps carried from window to window (:class:`FirstSubsteps`).
 
         A column whose neuronal Ca reaches the nNOS activation pole (only the authors' wrong-signed NMDA
         current gets there) gets NO_POLE: its step is redone from the window start with Ca_n and nNOS
         held at their values there, and they stay held. The authors' loose-tolerance solver steps
         across the pole with a path-dependent nNOS (notes 4.3); the radius does not depend on it."""
         hold = status == st.NO_POLE
-        y_new = self.step(y, p, inputs, dt_s, hold_no=hold)
+        h0 = None if substeps is None else substeps.h
+        y_new = self.step(y, p, inputs, dt_s, hold_no=hold, substeps=substeps)
         new = self.status(y_new)
         crossed = (new == st.NO_POLE) & ~hold
         if bool(crossed.any()):
             hold = hold | crossed
-            y_new = self.step(y, p, inputs, dt_s, hold_no=hold)
+            if substeps is not None:  # the redo starts from the same trial substeps (the other columns: same bits)
+                substeps.h = h0
+            y_new = self.step(y, p, inputs, dt_s, hold_no=hold, substeps=substeps)
             redone = self.status(y_new)
             new = torch.where(crossed & (redone == st.OK), torch.full_like(redone, st.NO_POLE), redone)
         status = st.merge(status, new)

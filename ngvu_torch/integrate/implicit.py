@@ -64,8 +64,10 @@ def ros2_step(f: Callable[[torch.Tensor], torch.Tensor], y: torch.Tensor, h):
     return y + h * (1.5 * k1 + 0.5 * k2), 0.5 * h * (k1 + k2)
 
 
-def ros2_adaptive(f, y: torch.Tensor, h: float, error_ratio, min_fraction: float = 2.0**-8) -> torch.Tensor:
-    """Advance every column by ``h`` with ROS2 substeps of its own length.
+def ros2_adaptive(f, y: torch.Tensor, h: float, error_ratio, min_fraction: float = 2.0**-8,
+                  h0: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Advance every column by ``h`` with ROS2 substeps of its own length: ``(y(h), first)``, ``first`` each
+    column's first accepted substep.
 
     ``f(z, cols)`` is dz/dt of the batch columns ``cols`` (an index tensor, or None for every column) at a state
     ``z`` of those columns (any trailing shape, :func:`jacobian`). ``error_ratio(y0, y1, err)`` gives per column
@@ -73,7 +75,10 @@ def ros2_adaptive(f, y: torch.Tensor, h: float, error_ratio, min_fraction: float
     range; ``0`` for a column to pass through). A rejected substep is retried shorter, an accepted one lets the
     next grow, with the standard controller ``0.9 ratio^(-1/2)`` clipped to [0.2, 2] for an order-1 estimate
     (Hairer & Wanner 1996, IV.8). Substeps never fall below ``min_fraction * h``; a column rejected there keeps
-    that substep (the caller's status check flags it).
+    that substep (the caller's status check flags it). Each column's first trial substep is ``h0`` (``[batch]``,
+    clipped to [min_fraction h, h]; None: ``h``): a caller that steps window after window passes the previous
+    window's ``first``, since each window of the unit starts the same kind of transient (docs/unit.md: 13 % fewer
+    substeps than a first trial of the whole window, rejected down to it).
 
     Once the columns still moving fit a quarter of the width they are gathered into a narrower batch
     (:func:`~ngvu_torch.integrate.splitting.narrow_width`, padded with copies of the last), so the columns that
@@ -81,20 +86,21 @@ def ros2_adaptive(f, y: torch.Tensor, h: float, error_ratio, min_fraction: float
     widths are whole vector lengths), so its path does not depend on the gathering."""
     batch = y.shape[1]
     done = torch.zeros(batch, dtype=y.dtype, device=y.device)
-    hc = torch.full_like(done, h)
     h_min = min_fraction * h
+    hc = torch.full_like(done, h) if h0 is None else h0.to(done).clamp(h_min, h)
+    first = torch.zeros_like(done)  # 0 until a column's first accepted substep
     cols = None  # the gathered columns, or None for all
     while True:
         active = h - done > 1e-9 * h
         n = int(active.sum())
         if n == 0:
-            return y
+            return y, first
         if narrow_width(n) < (batch if cols is None else cols.numel()):
             moving = torch.nonzero(active).flatten()
             cols = torch.cat([moving, moving[-1:].expand(narrow_width(n) - n)])
             y = y.clone()
         take = (lambda x: x) if cols is None else (lambda x: x[..., cols])  # noqa: E731
-        ys, ds, hs, act = take(y), take(done), take(hc), take(active)
+        ys, ds, hs, act, fs = take(y), take(done), take(hc), take(active), take(first)
         left = h - ds
         hs = torch.where(act, torch.minimum(hs, left), torch.zeros_like(hs))
         y1, err = ros2_step(lambda z: f(z, cols), ys, hs)
@@ -102,10 +108,11 @@ def ros2_adaptive(f, y: torch.Tensor, h: float, error_ratio, min_fraction: float
         last = hs >= left * (1.0 - 1e-12)
         ok = act & ((ratio <= 1.0) | (hs <= h_min * (1.0 + 1e-9)))
         ys = torch.where(ok, y1, ys)
+        fs = torch.where(ok & (fs == 0.0), hs, fs)
         ds = torch.where(ok, torch.where(last, torch.full_like(ds, h), ds + hs), ds)
         fac = (0.9 * ratio.clamp_min(1e-12).rsqrt()).nan_to_num(0.2).clamp(0.2, 2.0)
         hs = torch.clamp(hs * fac, min=h_min)
         if cols is None:
-            y, done, hc = ys, ds, hs
+            y, done, hc, first = ys, ds, hs, fs
         else:
-            y[:, cols], done[cols], hc[cols] = ys, ds, hs
+            y[:, cols], done[cols], hc[cols], first[cols] = ys, ds, hs, fs
