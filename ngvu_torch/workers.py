@@ -125,8 +125,9 @@ def _run_part(model: str, params, request) -> RunResult:
 
 
 def run_split(driver, params, request, workers: int) -> RunResult:
-    """:func:`ngvu_torch.simulation.run` of ``request`` with its members split over ``workers`` spawned processes
-    (the progress bar is the first part's); the parts' records joined along ``member``."""
+    """:func:`ngvu_torch.simulation.run` of ``request`` split over ``workers`` spawned processes
+    (the progress bar is the first part's), split by member or by unit (module docstring); the parts' records
+    joined along ``member`` or the unit axis, a member's status the worst of its parts'."""
     from .simulation import run
 
     n_unit_parts = unit_parts(driver, request, workers)

@@ -19,8 +19,9 @@ from ..compile_cache import SCALAR_CPP, CompileOrEager
 # batch padding: every column runs through the same vectorised kernel path. ATen's and inductor's CPU loops take
 # whole vectors (AVX-512: 16 float32 or 8 float64 lanes, ATen two vectors per iteration) and leave the rest to a
 # scalar tail loop (other libm bits); a width that is a multiple of 32 never has a tail, on AVX2 or AVX-512, so a
-# column's bits do not depend on the width (tests/test_speed_workers.py: 25 units at 32 columns equal the same
-# units in a 64-column batch). 32 rather than 64 so that one member of 50 units splits into two 32-wide parts.
+# column's bits do not depend on the width (tests/test_speed_workers.py: 20 units at 32 columns equal the same
+# units in a 40-unit batch at 64, eager; compiled: docs/unit.md, "Split by unit"). 32 rather than 64 so that
+# one member of 50 units splits into two 32-wide parts.
 PAD = 32
 
 
