@@ -112,10 +112,11 @@ class StepCost:
     per_column: float
 
     def __call__(self, batch: int) -> float:
-        """The cost at ``batch`` columns, padded like the steppers pad them (:func:`ngvu_torch.workers.padded`)."""
-        from .workers import padded
+        """The cost at ``batch`` columns, padded like the steppers pad them
+        (:func:`ngvu_torch.integrate.splitting.padded_width`)."""
+        from .integrate.splitting import padded_width  # splitting imports this module
 
-        return self.fixed + self.per_column * padded(batch)
+        return self.fixed + self.per_column * padded_width(batch)
 
 
 def pays(eager_s: float, compiled_s: float, compile_s: float) -> bool:

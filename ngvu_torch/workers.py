@@ -33,7 +33,7 @@ import torch
 
 from .errors import ConfigError
 from .integrate import status as st
-from .integrate.splitting import PAD
+from .integrate.splitting import padded_width
 from .models import RunResult
 
 # start of one spawned worker (import torch and ngvu_torch, build the state), measured on the project's
@@ -80,14 +80,9 @@ def unit_parts(driver, request, workers: int) -> int:
     parts for which each part's padded batch (members x its units) is narrower than the whole run's."""
     if request.members >= workers or not getattr(driver, "independent_units", False):
         return 1
-    whole = padded(request.members * request.n_units)
+    whole = padded_width(request.members * request.n_units)
     return max((w for w in range(2, min(workers, request.n_units) + 1)
-                if padded(request.members * -(-request.n_units // w)) < whole), default=1)
-
-
-def padded(columns: int) -> int:
-    """Batch width of ``columns`` padded to a multiple of :data:`~ngvu_torch.integrate.splitting.PAD`."""
-    return -(-columns // PAD) * PAD
+                if padded_width(request.members * -(-request.n_units // w)) < whole), default=1)
 
 
 def max_parts(driver, request) -> int:

@@ -45,6 +45,11 @@ def single_thread(device):
         torch.set_num_threads(n)
 
 
+def padded_width(columns: int) -> int:
+    """The batch width of ``columns`` padded to a multiple of :data:`PAD` (what :func:`pad_columns` makes)."""
+    return -(-columns // PAD) * PAD
+
+
 def pad_columns(x: torch.Tensor, batch: int) -> torch.Tensor:
     """Pad a last dimension of size ``batch`` to a multiple of :data:`PAD` (repeating the last column).
 
