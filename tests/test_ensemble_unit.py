@@ -138,7 +138,7 @@ def test_paired_control_shares_the_random_streams(tmp_path):
     ctrl = ngvu.simulate("unit", **kw).radius.values
     assert not np.array_equal(stim, ctrl)  # the train acts
     assert np.array_equal(ds.dilation_vs_control.values, 100.0 * (stim / ctrl - 1.0))
-    np.testing.assert_allclose(ds.mean_radius.values, stim.mean(axis=(1, 2)), rtol=1e-15)  # summation order
+    assert np.array_equal(ds.mean_radius.values, stim.mean(axis=2).mean(axis=1))  # the QoI's order: time, then units
     assert np.array_equal(ds.control_radius_end.values, ctrl[..., -1])
     assert np.array_equal(ds.peak_dilation.values, (100.0 * (stim / ctrl - 1.0)).max(-1).mean(-1))
     both = ngvu.simulate("unit", overrides={"stimulus.glu_start": 20.0}, per_member={"stimulus.glu_period": period},

@@ -260,7 +260,7 @@ class Vascular:
             ratio = torch.where(self.status(y1) == st.OK, ratio, torch.full_like(ratio, math.inf))
             return torch.where(self.status(y0) == st.OK, ratio, torch.zeros_like(ratio))
 
-        h0 = substeps.h if substeps is not None and substeps.h is not None and substeps.h.shape[0] == width else None
+        h0 = None if substeps is None else substeps.h
         if isinstance(self._rhs, CompileOrEager):  # compiled: its graph was traced outside inference mode
             y1, first = ros2_adaptive(f, y, dt_s, error_ratio, h0=h0)
         else:
