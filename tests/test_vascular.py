@@ -179,10 +179,10 @@ def test_substeps_gather_the_moving_columns_bitwise(monkeypatch):
 
 def test_first_substeps_carried_window_to_window(monkeypatch):
     """Each window's first trial substep is the previous window's first accepted one (FirstSubsteps): through
-    windows of changing mean glutamate (each starts a transient of neuronal Ca) they take fewer substeps than with
-    the whole window as first trial, every state agrees with that path within the step rule's tolerance (rtol 1e-3
-    of the local error; measured 2.3e-5 relative), and a column stepped alone with its own memory equals it in the
-    batch, bitwise."""
+    windows of changing mean astrocytic Ca and glutamate (each starts a transient of SMC Ca) they take fewer
+    substeps than with the whole window as first trial, every state agrees with that path within the step rule's
+    tolerance (rtol 1e-3 of the local error; measured 6.5e-5 relative), and a column stepped alone with its own
+    memory equals it in the batch, bitwise."""
     import ngvu_torch.integrate.implicit as imp
     from ngvu_torch.cell.vascular import FirstSubsteps
 
@@ -196,7 +196,7 @@ def test_first_substeps_carried_window_to_window(monkeypatch):
         y, code, subs = y0[:, cols], torch.zeros(len(cols), dtype=torch.int8), FirstSubsteps() if memory else None
         for w in range(12):
             glu = torch.full((len(cols),), 1e-3 * ((7 * w) % 5), dtype=torch.float64)  # window means of 0-4 uM
-            ca = torch.full((len(cols),), 0.1, dtype=torch.float64)
+            ca = torch.full((len(cols),), 0.1 + 0.1 * ((3 * w) % 4), dtype=torch.float64)  # 0.1-0.4 uM
             y, code = v.advance(y, p, {"ca_astro": ca, "glu_cleft": glu}, 0.05, code, subs)
         return y, code
 
@@ -206,7 +206,7 @@ def test_first_substeps_carried_window_to_window(monkeypatch):
     calls.clear()
     carried, code = run(list(range(8)), True)
     n_carried = len(calls)
-    assert (code == st.OK).all() and n_carried < 0.8 * n_fresh, (n_carried, n_fresh)  # measured 88 / 131
+    assert (code == st.OK).all() and n_carried < 0.8 * n_fresh, (n_carried, n_fresh)  # measured 67 / 91
     assert torch.allclose(carried, fresh, rtol=1e-3, atol=1e-6)
     alone, _ = run([5], True)
     assert torch.equal(alone[:, 0], carried[:, 5])
@@ -261,6 +261,37 @@ def test_paper_against_scipy_radau():
         if k % 50 == 0:
             r.append(float(y[SCHEMA.idx["radius"], 0]))
     assert np.max(abs(np.array(r) / r_ref - 1.0)) < 5e-3
+
+
+def test_neuronal_ca_exact_windows_against_radau(monkeypatch):
+    """Neuronal Ca is linear with the glutamate held (nitric_oxide.ca_n_drive), so every substep takes it exactly
+    (nitric_oxide.ca_n_exact) and its 13-ms relaxation no longer sets the substeps. Through 20 windows of changing
+    mean glutamate (0-4 uM, as a stochastic synapse gives) and astrocytic Ca (0.1-0.4 uM), from the paper rest,
+    every state agrees with an independent scipy Radau solve (rtol 1e-9, the inputs held per window) within a few
+    times the step rule's tolerance (measured: Ca_n 9e-12, the worst state, w_smc, 1.5e-3 relative to |x| + floor,
+    in 7.2 substeps per window; with Ca_n in the ROS2 error control: 3e-4, 7.1e-4 and 11.0)."""
+    import ngvu_torch.integrate.implicit as imp
+
+    v, p = block("paper")
+    y0 = v.init_state(p, [3.0])
+    calls = []
+    step = imp.ros2_step
+    monkeypatch.setattr(imp, "ros2_step", lambda f, z, h: calls.append(1) or step(f, z, h))
+    floor = v.floor[:, 0].numpy()
+    x, y, worst = y0[:, 0].numpy(), y0, np.zeros(len(SCHEMA))
+    for w in range(20):
+        u = {"ca_astro": t_(0.1 + 0.1 * ((3 * w) % 4)), "glu_cleft": t_(1e-3 * ((7 * w) % 5))}
+        f = lambda _, z: v.rhs(torch.from_numpy(z)[:, None], p, u)[:, 0].numpy()  # noqa: E731
+        jac = lambda _, z: jacobian(lambda q: v.rhs(q, p, u), torch.from_numpy(z)[:, None])[1][0].numpy()  # noqa: E731
+        ref = solve_ivp(f, (0.0, 0.05), x, method="Radau", rtol=1e-9, atol=1e-13 * (abs(x) + floor), jac=jac)
+        assert ref.success
+        x = ref.y[:, -1]
+        y, code = v.advance(y, p, u, 0.05, torch.zeros(1, dtype=torch.int8))
+        assert int(code[0]) == st.OK
+        worst = np.maximum(worst, abs(y[:, 0].numpy() - x) / (abs(x) + floor))
+    assert worst[SCHEMA.idx["ca_n"]] < 1e-9
+    assert worst.max() < 5e-3
+    assert len(calls) < 8 * 20
 
 
 def test_paper_multirate_halving_dt():

@@ -8,6 +8,7 @@ Units: uM, s, um; potentials in mV, the NMDA current in fA (pS mV). Glutamate in
     w_X = Glu/(K_mX + Glu),  I_Ca = -s_N 4 v_n G_M (P_Ca/P_M)(Ca_ex/M) / (1 + e^{alpha_v (v_n + beta_v)})
                                    x e^{2 v_n F/RT} / (1 - e^{2 v_n F/RT})      (fA per open receptor)
     dCa_n/dt = I_Ca (n_A w_A + n_B w_B)/(2 F V_spine)/(1 + lambda)^b - k_ex (Ca_n - Ca_rest)/(1 + lambda)
+             (linear in Ca_n with Glu held: solved exactly over a step, ca_n_exact)
     CaM = Ca_n/m_c = phi/phi',  phi = 1 + Q1 Ca + Q1 Q2 Ca^2 + Q1 Q2 Q3 Ca^3 + Q1 Q2 Q3 Q4 Ca^4   (Adair)
     dnNOS/dt = V_maxNOS CaM/(K_actNOS + CaM) - mu2_n nNOS
     dNO_n/dt = nNOS V_NOn O2_n/(K_mO2_n + O2_n) LArg/(K_mArg + LArg) + (NO_k - NO_n)/tau_nk - k_O2 NO_n^2 O2_n
@@ -66,6 +67,25 @@ def nmda_current(glu_um, q, farad, r_gas):
     return per_open * (q["n_NR2A"] * glu_um / (q["K_mA"] + glu_um) + q["n_NR2B"] * glu_um / (q["K_mB"] + glu_um))
 
 
+def ca_n_drive(q, glu_mm, farad, r_gas):
+    """``(a, k)`` of the neuronal Ca row, dCa_n/dt = a - k Ca_n, at cleft glutamate ``glu_mm`` (mM):
+    a = I_Ca (n_A w_A + n_B w_B)/(2 F V_spine)/(1 + lambda)^b + k_ex Ca_rest/(1 + lambda) (uM/s) and
+    k = k_ex/(1 + lambda) (1/s, 76 /s for the coded constants: a 13-ms relaxation). Nothing else enters, so with
+    the glutamate held over a step the row is linear with constant coefficients (:func:`ca_n_exact`)."""
+    lam = 1.0 + q["lambda_buf"]
+    influx = nmda_current(glu_mm * 1e3, q, farad, r_gas) / (2.0 * farad * q["V_spine"])
+    decay = q["k_ex"] / lam
+    return influx / lam ** q["buffer_influx"] + decay * q["Ca_rest_n"], decay
+
+
+def ca_n_exact(ca_n, drive, decay, h):
+    """Neuronal Ca (uM) after ``h`` s of dCa_n/dt = a - k Ca_n (:func:`ca_n_drive`) held:
+    Ca_n + (a/k - Ca_n)(1 - e^{-k h}), and Ca_n + a h where k = 0."""
+    relax = -torch.expm1(-decay * h)
+    safe = torch.where(decay > 0.0, decay, torch.ones_like(decay))
+    return torch.where(decay > 0.0, ca_n + (drive / safe - ca_n) * relax, ca_n + drive * h)
+
+
 def _calmodulin(ca, q):
     q1, q12 = q["Q_1"], q["Q_1"] * q["Q_2"]
     q123 = q12 * q["Q_3"]
@@ -101,10 +121,8 @@ def shear_activation(tau_w, q):
 
 def rates(s, q, glu_mm, ca_ec, radius_um, wss_pa, farad, r_gas):
     """Derivatives of :data:`SCHEMA` rows (per second)."""
-    lam = 1.0 + q["lambda_buf"]
-    influx = nmda_current(glu_mm * 1e3, q, farad, r_gas) / (2.0 * farad * q["V_spine"])
     ca_n = s["ca_n"]
-    d_ca_n = influx / lam ** q["buffer_influx"] - q["k_ex"] * (ca_n - q["Ca_rest_n"]) / lam
+    drive, decay = ca_n_drive(q, glu_mm, farad, r_gas)
     cam = _calmodulin(ca_n, q)
     two_d = 2.0 * q["D_cNO"]
     tau_nk, tau_ki, tau_ij = q["x_nk"] ** 2 / two_d, q["x_ki"] ** 2 / two_d, q["x_ij"] ** 2 / two_d
@@ -119,7 +137,7 @@ def rates(s, q, glu_mm, ca_ec, radius_um, wss_pa, farad, r_gas):
     pde = q["k_pde"] * cgmp * ((1.0 - q["pde_linear"]) * cgmp / (q["K_m_pde"] + cgmp) + q["pde_linear"] / q["K_m_pde"])
     g = q["gam_eNOS"]
     return {
-        "ca_n": d_ca_n,
+        "ca_n": drive - decay * ca_n,
         "nnos": q["V_maxNOS"] * cam / (q["K_actNOS"] + cam) - q["mu2_n"] * s["nnos"],
         "no_n": s["nnos"] * prod_n + (no_k - no_n) / tau_nk - q["k_O2"] * no_n**2 * q["O2_n"],
         "no_k": (no_n - no_k) / tau_nk + (no_i - no_k) / tau_ki - q["k_O2"] * no_k**2 * q["O2_k"],

@@ -260,12 +260,24 @@ class Vascular:
             ratio = torch.where(self.status(y1) == st.OK, ratio, torch.full_like(ratio, math.inf))
             return torch.where(self.status(y0) == st.OK, ratio, torch.zeros_like(ratio))
 
+        ca_n = SCHEMA.idx["ca_n"]
+        q = self._q(p)
+        drive, decay = nitric_oxide.ca_n_drive(q, u["glu_cleft"], q["Farad"], q["R_gas"])
+        moves = keep[ca_n]  # 0 where Ca_n is held
+
+        def exact(y0, y1, err, hs, cols):  # Ca_n: linear with the glutamate held (nitric_oxide.ca_n_exact)
+            z = nitric_oxide.ca_n_exact(y0[ca_n], take_columns(drive, cols, width), take_columns(decay, cols, width),
+                                        hs * take_columns(moves, cols, width))
+            y1, err = y1.clone(), err.clone()
+            y1[ca_n], err[ca_n] = z, 0.0
+            return y1, err
+
         h0 = None if substeps is None else substeps.h
         if isinstance(self._rhs, CompileOrEager):  # compiled: its graph was traced outside inference mode
-            y1, first = ros2_adaptive(f, y, dt_s, error_ratio, h0=h0)
+            y1, first = ros2_adaptive(f, y, dt_s, error_ratio, h0=h0, exact=exact)
         else:
             with torch.inference_mode():  # eager: ~25 % less dispatch, the same bits (splitting.plain)
-                y1, first = ros2_adaptive(f, y, dt_s, error_ratio, h0=h0)
+                y1, first = ros2_adaptive(f, y, dt_s, error_ratio, h0=h0, exact=exact)
             y1, first = plain(y1, first)
         if substeps is not None:
             substeps.h = first
@@ -292,7 +304,8 @@ class Vascular:
         h0 = None if substeps is None else substeps.h
         y_new = self.step(y, p, inputs, dt_s, hold_no=hold, substeps=substeps)
         new = self.status(y_new)
-        crossed = (new == st.NO_POLE) & ~hold
+        # a crossing also where it drove other states out of range (nNOS at the pole): the redo holds them
+        crossed = (y_new[SCHEMA.idx["ca_n"]] <= self.ca_n_pole) & ~hold & ~st.fatal(status)
         if bool(crossed.any()):
             hold = hold | crossed
             if substeps is not None:  # the redo starts from the same trial substeps (the other columns: same bits)

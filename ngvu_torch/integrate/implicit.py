@@ -65,7 +65,7 @@ def ros2_step(f: Callable[[torch.Tensor], torch.Tensor], y: torch.Tensor, h):
 
 
 def ros2_adaptive(f, y: torch.Tensor, h: float, error_ratio, min_fraction: float = 2.0**-8,
-                  h0: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  h0: torch.Tensor | None = None, exact=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Advance every column by ``h`` with ROS2 substeps of its own length: ``(y(h), first)``, ``first`` each
     column's first accepted substep.
 
@@ -78,7 +78,11 @@ def ros2_adaptive(f, y: torch.Tensor, h: float, error_ratio, min_fraction: float
     that substep (the caller's status check flags it). Each column's first trial substep is ``h0`` (``[batch]``,
     clipped to [min_fraction h, h]; None: ``h``): a caller that steps window after window passes the previous
     window's ``first``, since each window of the unit starts the same kind of transient (docs/unit.md: 13 % fewer
-    substeps than a first trial of the whole window, rejected down to it).
+    substeps than a first trial of the whole window, rejected down to it). ``exact(y0, y1, err, h, cols)`` (None:
+    none) returns ``(y1, err)`` with the rows that have a closed-form solution over a substep of length ``h``
+    (``[columns]``) set to it and their error estimate to 0, before the error test: ROS2 keeps order 2 for the
+    other rows, and such a row's own transient no longer sets the substeps (the vascular block's neuronal Ca,
+    :func:`~ngvu_torch.cell.nitric_oxide.ca_n_exact`).
 
     Once the columns still moving fit a quarter of the width they are gathered into a narrower batch
     (:func:`~ngvu_torch.integrate.splitting.narrow_width`, padded with copies of the last), so the columns that
@@ -104,6 +108,8 @@ def ros2_adaptive(f, y: torch.Tensor, h: float, error_ratio, min_fraction: float
         left = h - ds
         hs = torch.where(act, torch.minimum(hs, left), torch.zeros_like(hs))
         y1, err = ros2_step(lambda z: f(z, cols), ys, hs)
+        if exact is not None:
+            y1, err = exact(ys, y1, err, hs, cols)
         ratio = error_ratio(ys, y1, err)
         last = hs >= left * (1.0 - 1e-12)
         ok = act & ((ratio <= 1.0) | (hs <= h_min * (1.0 + 1e-9)))
