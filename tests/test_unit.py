@@ -2,6 +2,7 @@
 
 import os
 
+import numpy as np
 import pytest
 import torch
 import xarray as xr
@@ -230,3 +231,26 @@ def test_paper_unit_keeps_every_state_in_range_for_600_s():
     ratio = r.variables["radius"][0].numpy() / radii.numpy()[:, None]
     assert float(r.time_s[-1]) == pytest.approx(LONG_T_END)
     assert 0.5 < ratio.min() and ratio.max() < 1.5
+
+
+def test_synapse_look_ahead_is_window_by_window_bitwise(monkeypatch):
+    """The unit steps its synapse up to LOOKAHEAD_WINDOWS windows ahead of the vascular block (each column on into
+    its next window without waiting for the others): every variable, the release events summed over a record
+    interval of two windows and the status equal those of window-by-window stepping bitwise, with the columns of a
+    frozen member (saturated SERCA: out of range in its first window) among them, and the look-ahead never runs past the run."""
+    import ngvu_torch.cell.unit as unit_mod
+    from ngvu_torch import simulate
+
+    kw = dict(members=2, n_units=3, duration_s=0.3, record_dt_ms=100.0, compile=False, seed=3,
+              per_member={"neuron.v3": torch.tensor([90.0, 1e4]), "neuron.k3": torch.tensor([100.0, 1.0])})
+    seen = []
+    windows = unit_mod.UnitModel._lookahead
+    monkeypatch.setattr(unit_mod.UnitModel, "_lookahead", staticmethod(lambda s: seen.append(windows(s)) or seen[-1]))
+    monkeypatch.setattr(unit_mod, "LOOKAHEAD_WINDOWS", 4)
+    ahead = simulate("unit", **kw)
+    assert seen == [4, 2]  # 6 windows: never past the run's end
+    monkeypatch.setattr(unit_mod, "LOOKAHEAD_WINDOWS", 1)
+    plain = simulate("unit", **kw)
+    assert int(plain.status[1]) != 0 and int(plain.status[0]) == 0
+    for name in plain.data_vars:
+        assert np.array_equal(ahead[name].values, plain[name].values, equal_nan=True), name

@@ -28,6 +28,7 @@ from ..compile_cache import StepCost, pays
 from ..errors import ConfigError
 from ..integrate import rng, splitting, status
 from ..integrate.gates import exp_step, exp_step_rows, stack_terms
+from ..integrate.splitting import Windows
 from ..models import DriverBase
 from ..state import Rows, StateSchema, prefixed
 from . import astrocyte, gliotransmission, neuron, postsynaptic, release, stimulus
@@ -724,6 +725,25 @@ class SynapseModel(DriverBase):
         s.y, s.code, s.clock, s.sums = s.stepper.interval(s.y, s.code, s.clock, duration_s * 1e3, s.p, s.keys,
                                                           s.lo, s.hi)
         return s
+
+    def windows(self, state: SynapseState, n: int, window_s: float) -> Windows:
+        """Step through ``n`` consecutive windows of ``window_s`` (each a multiple of the step) at once; the record
+        of each window's end (:class:`~ngvu_torch.integrate.splitting.Windows`; :meth:`at_window` makes it a state).
+        A column's path is the one of ``n`` calls of :meth:`advance`, bitwise; paced, the batch takes fewer steps
+        (each column goes on into its next window without waiting for the others)."""
+        steps_in(window_s, state.stepper.dt)
+        s = state
+        s.y, s.code, s.clock, ahead = s.stepper.windows(s.y, s.code, s.clock, n, window_s * 1e3, s.p, s.keys, s.lo,
+                                                        s.hi)
+        s.sums = ahead.at(n - 1)[2]
+        return ahead
+
+    @staticmethod
+    def at_window(state: SynapseState, ahead: Windows, j: int) -> SynapseState:
+        """``state`` as it was at the end of window ``j`` of ``ahead`` (its state, codes and that window's sums;
+        the clock stays the latest): what :meth:`observe` and the unit read."""
+        y, code, sums = ahead.at(j)
+        return replace(state, y=y, code=code, sums=sums)
 
     @staticmethod
     def columns(state: SynapseState, cols: torch.Tensor) -> SynapseState:

@@ -35,6 +35,7 @@ import torch
 from ..compile_cache import StepCost, pays
 from ..errors import ConfigError
 from ..integrate import status as st
+from ..integrate.splitting import Windows
 from ..models import CASES, DriverBase, Observable, add_responses, by_case, case_status
 from ..params import load_params
 from . import synapse as syn_mod
@@ -63,6 +64,10 @@ PROTOCOLS = {"dormanns2015": 2015, "dormanns2016": 2016}  # vascular-only preset
 VASCULAR_EAGER = StepCost(fixed=0.095, per_column=1.23e-3)
 VASCULAR_COMPILED = StepCost(fixed=0.0062, per_column=3e-5)
 VASCULAR_COMPILE_S = 57.0
+# the synapse's look-ahead (UnitModel.advance): windows stepped ahead of the vascular block, and the most memory
+# their recorded states take (a batch of 16384 paper units, 47 float64 rows: 10 windows)
+LOOKAHEAD_WINDOWS = 20
+LOOKAHEAD_BYTES = 2**26
 
 
 @dataclass
@@ -148,6 +153,17 @@ class UnitState:
     synapse: syn_mod.SynapseState
     vascular: VascularState
     cases: int = 1  # 2 with the paired control: the members as requested, then their control
+    horizon: int = 0  # exchange windows of the run (the look-ahead never steps the synapse past them)
+    ahead: Windows | None = None  # the synapse's windows stepped ahead of the vascular block (UnitModel.advance)
+    ahead_at: int = 0  # of which the vascular block has taken this many
+    events: dict = field(default_factory=dict)  # release events of the last UnitModel.advance, [batch] each
+
+    @property
+    def synapse_now(self) -> syn_mod.SynapseState:
+        """The synapse as at the vascular block's time (the last window taken of those stepped ahead)."""
+        if self.ahead is None or self.ahead_at == 0:
+            return self.synapse
+        return syn_mod.SynapseModel.at_window(self.synapse, self.ahead, self.ahead_at - 1)
 
 
 class UnitModel(_CellDriver):
@@ -268,11 +284,17 @@ class UnitModel(_CellDriver):
             raise ConfigError(f"--dt {dt} ms must divide the exchange step {SLOW_DT_MS} ms")
         compile_vascular = self.resolved_options(params, request)["compile_vascular"]
         vascular = _vascular_state(params, request, params.preset, compile_vascular)
-        return UnitState(self.synapse.init(params, self._synapse_request(request)), vascular, cases)
+        return UnitState(self.synapse.init(params, self._synapse_request(request)), vascular, cases,
+                         horizon=_windows(request.duration_s))
 
     def advance(self, state: UnitState, duration_s: float, inputs=None) -> UnitState:
         """``duration_s`` (whole exchange windows) with the network ``inputs`` (``[members, n_units]``, both cases
-        alike) held; release events of the interval in ``state.synapse.sums``."""
+        alike) held; release events of the interval in ``state.events``.
+
+        The synapse does not read the vascular block, so it is stepped up to :data:`LOOKAHEAD_WINDOWS` windows
+        ahead of it (:meth:`SynapseModel.windows`, never past the run's end): each column goes through them at its
+        own pace, the same path bitwise as window by window (:meth:`synapse_window`), in about half the batch
+        steps (docs/unit.md, "Look-ahead")."""
         v = state.vascular
         if inputs and state.cases == 2:
             inputs = {k: x.repeat(2, 1) for k, x in self.check_inputs(inputs, v.members // 2, v.n_units).items()}
@@ -281,17 +303,29 @@ class UnitModel(_CellDriver):
         events = {n: torch.zeros(batch, dtype=state.synapse.y.dtype, device=state.synapse.y.device)
                   for n in syn_mod.EVENT_VARIABLES}
         for _ in range(_windows(duration_s)):
-            u = self.synapse_window(state)
+            if state.ahead is None or state.ahead_at == len(state.ahead):
+                state.ahead, state.ahead_at = self.synapse.windows(state.synapse, self._lookahead(state), SLOW_DT_S), 0
+            state.ahead_at += 1
+            now = state.synapse_now
+            v.code = st.merge(v.code, now.code[:batch])
             for n in events:
-                events[n] += state.synapse.sums[n][:batch]
-            self.vascular_window(v, u)
-        state.synapse.sums = events
+                events[n] += now.sums[n][:batch]
+            self.vascular_window(v, self.window_inputs(now))
+        state.events = events
         return state
 
+    @staticmethod
+    def _lookahead(state: UnitState) -> int:
+        """Windows to step the synapse ahead: :data:`LOOKAHEAD_WINDOWS`, at most what the run has left (at least 1)
+        and what :data:`LOOKAHEAD_BYTES` of recorded states hold."""
+        per_window = state.synapse.y.numel() * state.synapse.y.element_size()
+        return max(1, min(LOOKAHEAD_WINDOWS, state.horizon - state.vascular.windows, LOOKAHEAD_BYTES // per_window))
+
     def synapse_window(self, state: UnitState) -> dict[str, torch.Tensor]:
-        """Advance the synapse by one exchange window; its outputs to the vascular block (:meth:`window_inputs`)."""
+        """Advance the synapse by one exchange window (no look-ahead: the coupled model's replays); its outputs to
+        the vascular block (:meth:`window_inputs`)."""
         s = self.synapse.advance(state.synapse, SLOW_DT_S)
-        state.synapse = s
+        state.synapse, state.ahead = s, None
         state.vascular.code = st.merge(state.vascular.code, s.code[: s.batch])
         return self.window_inputs(s)
 
@@ -318,7 +352,9 @@ class UnitModel(_CellDriver):
         (:data:`RESPONSES`) of the stimulus case (0) against the control (1) ``[members, n_units]``."""
         wanted = list(dict.fromkeys(RESPONSES[n][1] if n in RESPONSES else n for n in names))
         out = self._observe_vascular(state.vascular, wanted)
-        out |= self.synapse.observe(state.synapse, [n for n in wanted if n in syn_mod.VARIABLES])
+        now = state.synapse_now
+        now = replace(now, sums=now.sums | state.events)  # the events of the whole interval
+        out |= self.synapse.observe(now, [n for n in wanted if n in syn_mod.VARIABLES])
         out = add_responses({n: by_case(x, state.cases) for n, x in out.items()}, names, RESPONSES)
         return {n: out[n] for n in names}
 

@@ -20,7 +20,7 @@ import torch
 from torch._higher_order_ops import while_loop
 
 from ..compile_cache import SCALAR_CPP, CompileOrEager
-from .splitting import narrow_width, plain, take_columns
+from .splitting import Windows, narrow_width, plain, take_columns
 
 CHUNK = 64  # steps between the host checks of an interval
 
@@ -65,31 +65,58 @@ class PacedStepper:
     def interval(self, y, code, clock, duration_ms: float, p, keys, lo, hi):
         """Every column from its time to ``t0 + duration_ms`` with ``t0`` the clock's time (the same in every
         column at an interval start): ``(y, code, clock, sums)``, ``sums`` the named step outputs summed over
-        the interval, each ``[batch]``."""
+        the interval, each ``[batch]`` (one window of :meth:`windows`)."""
+        y, code, clock, w = self.windows(y, code, clock, 1, duration_ms, p, keys, lo, hi)
+        return y, code, clock, w.at(0)[2]
+
+    def windows(self, y, code, clock, n: int, window_ms: float, p, keys, lo, hi):
+        """``n`` consecutive windows of ``window_ms`` from the clock's time ``t0`` (the same in every column):
+        ``(y, code, clock, windows)`` at the end of the last one, and per window the state, codes and sums at its end
+        (:class:`~ngvu_torch.integrate.splitting.Windows`).
+
+        Each column goes through its windows at its own pace: one that reaches the end of its window goes on into
+        the next at the following chunk, without waiting for the columns still in an event. Its path is the one it
+        takes window by window (a column at its window end does not move, and the window ends are the same
+        floats, ``t0 + window_ms`` added up), so the batch takes about the columns' mean number of steps over the
+        ``n`` windows rather than the sum of each window's slowest column (docs/unit.md, "Look-ahead")."""
         t, k = clock
-        t_end = (t.max() + duration_ms).to(torch.float64).reshape(1)  # [1], not 0-d: a 0-d float input makes
-        # dynamo trace it as a Python scalar and restart its analysis once (tensorify), a whole second trace
-        acc = torch.zeros(len(self.sums), y.shape[1], dtype=y.dtype, device=y.device)
+        width, dev = y.shape[1], y.device
+        edges, e = [], t.max().to(torch.float64)
+        for _ in range(n):
+            e = e + window_ms
+            edges.append(e)
+        edges = torch.stack(edges)  # [n] ms
+        at = torch.zeros(width, dtype=torch.int64, device=dev)  # each column's window; n: through them all
+        acc = torch.zeros(len(self.sums), width, dtype=y.dtype, device=dev)
+        out = Windows.empty(y, code, n, self.sums)
         cols = None  # the gathered columns, or None for all
-        sub = (y, code, acc, t, k, p, keys)
         while True:
-            out = self.advance(*sub[:5], t_end, *sub[5:], lo, hi)
-            if cols is None:
-                y, code, acc, t, k = out
-            else:
-                for full, part in zip((y, code, acc, t, k), out):
-                    full[..., cols] = part
-            left = torch.nonzero((t < t_end) & (code == 0)).flatten()
-            n = left.numel()
-            if n == 0:
+            t_end = edges[at.clamp(max=n - 1)]
+            while True:  # record the window ends reached (a frozen column passes all its windows at once)
+                done = (at < n) & ((t >= t_end) | (code != 0))
+                if not bool(done.any()):
+                    break
+                t = torch.where(done, t_end, t)  # frozen columns stop with their window
+                c = torch.nonzero(done).flatten()
+                w = at[c]
+                out.y[:, w, c], out.code[w, c], out.sums[:, w, c] = y[:, c], code[c], acc[:, c]
+                acc[:, c] = 0.0
+                at = at + done.to(at.dtype)
+                t_end = edges[at.clamp(max=n - 1)]
+            left = torch.nonzero(at < n).flatten()
+            m = left.numel()
+            if m == 0:
                 break
-            width = y.shape[1] if cols is None else cols.numel()
-            if narrow_width(n) < width:  # gather the moving columns (padded with copies of the last one)
-                cols = torch.cat([left, left[-1:].expand(narrow_width(n) - n)])
-            sub = (y, code, acc, t, k) if cols is None else tuple(x[..., cols] for x in (y, code, acc, t, k))
-            sub = sub + tuple(take_columns(x, cols, y.shape[1]) for x in (p, keys))
-        t = torch.where(code == 0, t, t_end)  # frozen columns stop with the interval
-        return y, code, (t, k), dict(zip(self.sums, acc.unbind(0)))
+            if narrow_width(m) < (width if cols is None else cols.numel()):  # gather the moving columns
+                cols = torch.cat([left, left[-1:].expand(narrow_width(m) - m)])  # (padded with copies of the last)
+            sub = [take_columns(x, cols, width) for x in (y, code, acc, t, k, t_end, p, keys)]
+            res = self.advance(*sub[:6], *sub[6:], lo, hi)
+            if cols is None:
+                y, code, acc, t, k = res
+            else:
+                for full, part in zip((y, code, acc, t, k), res):
+                    full[..., cols] = part
+        return y, code, (t, k), out
 
     def mean(self, total: torch.Tensor, duration_ms: float) -> torch.Tensor:
         """The mean over an interval of ``duration_ms`` from the sum of a time integral (value x ms)."""

@@ -9,6 +9,7 @@ feeds the counter-based random numbers. Nothing syncs with the host inside a rec
 from __future__ import annotations
 
 import contextlib
+from dataclasses import dataclass
 
 import torch
 from torch._higher_order_ops import while_loop
@@ -83,6 +84,33 @@ def plain(*tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
     return tuple(x.clone() for x in tensors)
 
 
+@dataclass
+class Windows:
+    """A stepper's record of ``n`` consecutive windows (:meth:`Stepper.windows`,
+    :meth:`~ngvu_torch.integrate.paced.PacedStepper.windows`): per window the state ``y`` ``[n_state, n, width]`` and
+    the codes ``code`` ``[n, width]`` at its end, and the step outputs ``names`` summed over it, ``sums``
+    ``[len(names), n, width]``."""
+
+    y: torch.Tensor
+    code: torch.Tensor
+    sums: torch.Tensor
+    names: tuple[str, ...]
+
+    @classmethod
+    def empty(cls, y: torch.Tensor, code: torch.Tensor, n: int, names: tuple[str, ...]) -> "Windows":
+        """Room for ``n`` windows of a batch like ``y`` and ``code``."""
+        width = y.shape[1]
+        return cls(y.new_empty(y.shape[0], n, width), code.new_empty(n, width), y.new_empty(len(names), n, width),
+                   tuple(names))
+
+    def __len__(self) -> int:
+        return self.code.shape[0]
+
+    def at(self, j: int) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Window ``j``: ``(y, code, sums)`` at its end, ``sums`` by name, each ``[width]``."""
+        return self.y[:, j], self.code[j], dict(zip(self.names, self.sums[:, j].unbind(0)))
+
+
 class Stepper:
     """Advances a splitting step ``step(y, p, t, k, keys, code, lo, hi) -> (y, code, *sums)`` over whole
     intervals of ``n`` steps of ``dt`` (ms), at time ``t = k * dt``; ``sums`` names the step outputs
@@ -128,6 +156,18 @@ class Stepper:
         acc = torch.zeros(len(self.sums), y.shape[1], dtype=y.dtype, device=y.device)
         y, code, acc, k = self.advance(y, code, acc, k, k + n_steps, p, keys, lo, hi)
         return y, code, k, dict(zip(self.sums, acc.unbind(0)))
+
+    def windows(self, y, code, k, n: int, window_ms: float, p, keys, lo, hi):
+        """``n`` consecutive intervals of ``window_ms``: ``(y, code, k, windows)`` at the end of the last one, and
+        per interval the state, codes and sums at its end (:class:`Windows`; the batch steps together, so this is
+        :meth:`interval` ``n`` times)."""
+        out = Windows.empty(y, code, n, self.sums)
+        for j in range(n):
+            y, code, k, sums = self.interval(y, code, k, window_ms, p, keys, lo, hi)
+            out.y[:, j], out.code[j] = y, code
+            for i, name in enumerate(self.sums):
+                out.sums[i, j] = sums[name]
+        return y, code, k, out
 
     def mean(self, total: torch.Tensor, duration_ms: float) -> torch.Tensor:
         """The mean over an interval of ``duration_ms`` from the sum of a value over its steps."""
