@@ -405,7 +405,7 @@ class Synapse:
                 y_out[self.idx["glu_cleft"]])
 
     def paced_step(self, y, p, t, k, keys, t_end, code, lo, hi, pace: Pace):
-        """One event-paced step of every column to at most ``t_end`` (ms, ``[1]``): ``t`` (ms, float64) and ``k``
+        """One event-paced step of every column to at most its ``t_end`` (ms, ``[batch]``): ``t`` (ms, float64) and ``k``
         (int64) are per column ``[batch]``; the step ``dt`` of each column is :meth:`Pace.dt` of its state.
 
         The continuous states take the exponential step of :meth:`step` at that ``dt``; the discrete parts

@@ -59,10 +59,11 @@ UNIT_OPTIONS = ("compile_vascular", "control")  # the unit's own options; the re
 PROTOCOLS = {"dormanns2015": 2015, "dormanns2016": 2016}  # vascular-only preset -> Dormanns protocol year
 # compile="auto" costs of one vascular window (ROS2 with its adaptive substeps) at a padded batch width, and the
 # cold compile of its right-hand side (two graphs), measured like the synapse's (synapse.EAGER_STEP) with
-# benchmarks/compile_cost.py, machine idle (stop 24): eager 174 ms at 64 and 1.36 s at 1024 columns (inference
-# mode); compiled 8.1 ms at 64, first window +56.5 s (cold cache)
-VASCULAR_EAGER = StepCost(fixed=0.095, per_column=1.23e-3)
-VASCULAR_COMPILED = StepCost(fixed=0.0062, per_column=3e-5)
+# benchmarks/compile_cost.py, machine idle: eager 7.0 ms at 64 and 60.7 ms at 1024 columns (inference mode),
+# compiled 3.6 ms at 64 and 10.3 ms at 256 (2026-12-24, with spine Ca exact over each substep: 174 ms, 1.36 s and
+# 8.1 ms before); first window +56.5 s (cold cache, stop 24)
+VASCULAR_EAGER = StepCost(fixed=3.4e-3, per_column=5.6e-5)
+VASCULAR_COMPILED = StepCost(fixed=1.4e-3, per_column=3.5e-5)
 VASCULAR_COMPILE_S = 57.0
 # the synapse's look-ahead (UnitModel.advance): windows stepped ahead of the vascular block, and the most memory
 # their recorded states take (a batch of 16384 paper units, 47 float64 rows: 10 windows)

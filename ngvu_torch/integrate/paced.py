@@ -4,14 +4,15 @@ batched layout.
 A step rule (:class:`ngvu_torch.cell.synapse.Pace`) gives each column its step from its state at the step
 start: the fine step through spikes, releases and their transients, up to ``dt_max`` through the quiet
 stretches. The paced step ``step(y, p, t, k, keys, t_end, code, lo, hi) -> (y, code, t, k, *sums)`` moves
-each column from its own time ``t`` (ms) by its own step, never past ``t_end``, and counts its own steps in
-``k`` (the counter of its random numbers), so a column's path depends on nothing but its own state and
+each column from its own time ``t`` (ms) by its own step, never past its own ``t_end``, and counts its own steps
+in ``k`` (the counter of its random numbers), so a column's path depends on nothing but its own state and
 keys: not on its batch position, its neighbours' events or the batch size.
 
-An interval runs the step until every column is at ``t_end``, in chunks of :data:`CHUNK` steps (one
-``torch.compile``-d ``while_loop`` per chunk where compiled). Between chunks the columns still moving are
-gathered into a narrower batch once they fill no more than a quarter of it (widths ``64 * 4^j``, so few
-shapes compile), so the columns that need fine steps do not make the whole batch take them.
+:meth:`PacedStepper.windows` runs the step through consecutive windows, in chunks of :data:`CHUNK` steps (one
+``torch.compile``-d ``while_loop`` per chunk where compiled). Between chunks each column that reached the end of
+its window is recorded and goes on into its next one, and the columns still moving are gathered into a narrower
+batch once they fill no more than a quarter of it (widths ``32 * 4^j``, so few shapes compile), so the columns
+that need fine steps do not make the whole batch take them. An interval is one window.
 """
 
 from __future__ import annotations
