@@ -13,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as hs
 
-from ngvu_torch import simulation
+from ngvu_torch import simulation, workers
 from ngvu_torch.arterial import solver
 from ngvu_torch.cli import main
 from ngvu_torch.commands import micro
@@ -75,6 +75,7 @@ COMMANDS = {  # base command line, options with a value, flags
 def cut_off_work():
     mp = pytest.MonkeyPatch()
     mp.setattr(simulation, "single_thread", _work)  # synapse, cell: entered after init, before the loop
+    mp.setattr(workers, "run_split", _work)  # a run split over worker processes (their work is not patched)
     mp.setattr(micro, "CoupledFlow", _work)
     mp.setattr(solver, "ArterialModel", _work)
     mp.setattr(EnsembleStore, "prepare", _work)

@@ -68,6 +68,12 @@ def test_cell_plots_have_legend_title_and_segment_radius(tmp_path, figures):
     dashed = [ln for ln in ax.get_lines() if ln.get_linestyle() == "--"]
     assert len(dashed) == 1 and list(dashed[0].get_ydata()) == [18.0, 18.0]
     assert figures["c_calcium.png"].axes[0].get_legend() is not None
+    many = tmp_path / "m.zarr"  # beyond 10 units: the median and the 5-95 % band, not a line per unit
+    assert main(["cell", "--preset", "dormanns2015", "--duration", "0.1", "--units", "12", "--radius-um", "18",
+                 "--out", str(many), "--plot", "--no-progress"]) == 0
+    ax = figures["m_radius.png"].axes[0]
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["5-95 % of 12 units", "median over the units",
+                                                                   "segment radius"]
 
 
 def test_histogram_of_a_constant_is_one_bar_at_its_value():

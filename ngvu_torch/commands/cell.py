@@ -42,9 +42,13 @@ def add_arguments(p) -> None:
     p.add_argument("--plot", action="store_true", help="PNGs of the radius and Ca traces next to the store")
 
 
+PLOT_UNITS = 10  # units drawn one line each (beyond: median and 5-95 % band)
+
+
 def plot(ds, out: Path, radii_um, title: str) -> list[Path]:
-    """Radius and Ca traces of member 0 (one line per unit, legend up to 10 units), PNGs next to the store;
-    the radius panel has a dashed line at each segment (initial) radius ``radii_um`` [units]."""
+    """Radius and Ca traces of member 0, PNGs next to the store: one line per unit up to :data:`PLOT_UNITS` units,
+    beyond that the median over the units and their 5-95 % band; the radius panel has a dashed line at each
+    segment (initial) radius ``radii_um`` [units]."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -55,14 +59,19 @@ def plot(ds, out: Path, radii_um, title: str) -> list[Path]:
         names = [n for n in names if n in ds]
         fig, axes = plt.subplots(len(names), 1, figsize=(7, 2.4 * len(names) + 0.5), sharex=True, squeeze=False)
         for ax, n in zip(axes[:, 0], names):
-            for u in range(ds.sizes["unit"]):
-                ax.plot(ds.time, ds[n].isel(member=0, unit=u), lw=0.8, label=f"unit {u}")
+            x = np.asarray(ds[n].isel(member=0).transpose("unit", "time"))
+            if len(x) <= PLOT_UNITS:
+                for u, trace in enumerate(x):
+                    ax.plot(ds.time, trace, lw=0.8, label=f"unit {u}")
+            else:
+                lo, med, hi = np.nanquantile(x, [0.05, 0.5, 0.95], axis=0)
+                ax.fill_between(ds.time, lo, hi, alpha=0.3, label=f"5-95 % of {len(x)} units")
+                ax.plot(ds.time, med, lw=1.0, label="median over the units")
             if n == "radius":
                 for i, r in enumerate(np.unique(np.asarray(radii_um, dtype=float))):
                     ax.axhline(r, ls="--", lw=0.8, color="0.4", label="segment radius" if i == 0 else None)
             ax.set_ylabel(f"{ds[n].attrs.get('long_name', n)}\n({ds[n].attrs['units']})", fontsize=8)
-            if ds.sizes["unit"] <= 10 or n == "radius":
-                ax.legend(fontsize=7, loc="best", ncol=2)
+            ax.legend(fontsize=7, loc="best", ncol=2)
         axes[0, 0].set_title(title, fontsize=9)
         axes[-1, 0].set_xlabel("time (s)")
         fig.tight_layout()
