@@ -52,7 +52,7 @@ def probe() -> float:
     t0, acc = time.perf_counter(), 0
     for i in range(10_000_000):
         acc += i * i
-    return time.perf_counter() - t0
+    return elapsed(t0, "CPU probe")
 
 
 def radius_apart(a: Path, b: Path) -> float:
