@@ -266,10 +266,9 @@ class Vascular:
         moves = keep[ca_n]  # 0 where Ca_n is held
 
         def exact(y0, y1, err, hs, cols):  # Ca_n: linear with the glutamate held (nitric_oxide.ca_n_exact)
-            z = nitric_oxide.ca_n_exact(y0[ca_n], take_columns(drive, cols, width), take_columns(decay, cols, width),
-                                        hs * take_columns(moves, cols, width))
-            y1, err = y1.clone(), err.clone()
-            y1[ca_n], err[ca_n] = z, 0.0
+            y1[ca_n] = nitric_oxide.ca_n_exact(y0[ca_n], take_columns(drive, cols, width),
+                                               take_columns(decay, cols, width), hs * take_columns(moves, cols, width))
+            err[ca_n] = 0.0
             return y1, err
 
         h0 = None if substeps is None else substeps.h

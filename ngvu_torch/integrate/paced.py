@@ -95,10 +95,10 @@ class PacedStepper:
             t_end = edges[at.clamp(max=n - 1)]
             while True:  # record the window ends reached (a frozen column passes all its windows at once)
                 done = (at < n) & ((t >= t_end) | (code != 0))
-                if not bool(done.any()):
+                c = torch.nonzero(done).flatten()  # one host sync
+                if c.numel() == 0:
                     break
                 t = torch.where(done, t_end, t)  # frozen columns stop with their window
-                c = torch.nonzero(done).flatten()
                 w = at[c]
                 out.y[:, w, c], out.code[w, c], out.sums[:, w, c] = y[:, c], code[c], acc[:, c]
                 acc[:, c] = 0.0
