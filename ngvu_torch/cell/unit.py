@@ -66,8 +66,10 @@ VASCULAR_EAGER = StepCost(fixed=3.4e-3, per_column=5.6e-5)
 VASCULAR_COMPILED = StepCost(fixed=1.4e-3, per_column=3.5e-5)
 VASCULAR_COMPILE_S = 57.0
 # the synapse's look-ahead (UnitModel.advance): windows stepped ahead of the vascular block, and the most memory
-# their recorded states take (a batch of 16384 paper units, 47 float64 rows: 10 windows)
-LOOKAHEAD_WINDOWS = 20
+# their recorded states take (a batch of 16384 paper units, 47 float64 rows: 10 windows). The batch takes the steps
+# of its slowest column over a look-ahead, which comes closer to the columns' mean the longer it is: 25 paper units
+# over 20 s took 153 batch steps per window at 20 windows, 132 at 100 (5 s), against a mean column of 100 (docs/unit.md)
+LOOKAHEAD_WINDOWS = 100
 LOOKAHEAD_BYTES = 2**26
 
 
@@ -295,7 +297,7 @@ class UnitModel(_CellDriver):
         The synapse does not read the vascular block, so it is stepped up to :data:`LOOKAHEAD_WINDOWS` windows
         ahead of it (:meth:`SynapseModel.windows`, never past the run's end): each column goes through them at its
         own pace, the same path bitwise as window by window (:meth:`synapse_window`), in about half the batch
-        steps (docs/unit.md, "Look-ahead")."""
+        steps (docs/unit.md, "Look-ahead"). The progress of the run moves in steps of that many windows."""
         v = state.vascular
         if inputs and state.cases == 2:
             inputs = {k: x.repeat(2, 1) for k, x in self.check_inputs(inputs, v.members // 2, v.n_units).items()}
