@@ -39,6 +39,8 @@ for the widest batches.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import os
 import warnings
 from dataclasses import dataclass
@@ -146,6 +148,22 @@ class CompileOrEager:
                 warnings.warn(f"torch.compile failed ({_failed}); running eagerly instead (the results of "
                               "compile=False, slower)", CompileFallbackWarning, stacklevel=2)
         return self.eager(*args)
+
+
+@contextlib.contextmanager
+def collector_paused():
+    """Python's cyclic garbage collector off while a run traces its compiled graphs (``with`` around the first
+    interval): dynamo's tracing builds ~1e6 short-lived objects, and the collector's full passes over the growing
+    heap took 1.0-1.1 s of a 16-s run of 25 paper units (gc callbacks: 9 full collections, each longer than the
+    last), with the cache warm; paused, the peak memory grew by 10 MB. On exit the collector is on again where it
+    was on before, and its next pass collects what tracing left."""
+    was_on = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_on:
+            gc.enable()
 
 
 def _reason(e: Exception) -> str:

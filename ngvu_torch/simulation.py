@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from .compile_cache import collector_paused
 from .errors import ConfigError
 from .integrate.splitting import single_thread
 from .models import RunRequest, RunResult, get_model
@@ -65,6 +66,9 @@ def run(driver, params, request: RunRequest) -> RunResult:
     dt_rec_s = round(request.record_dt_ms / grain) * grain * 1e-3
     rec: dict[str, torch.Tensor] = {}
     with single_thread(request.device), contextlib.ExitStack() as stack:  # init too: calibrations step the units
+        tracing = stack.enter_context(contextlib.ExitStack())  # init and the first interval trace the graphs
+        if request.compile:
+            tracing.enter_context(collector_paused())
         state = driver.init(params, request)
         bar = stack.enter_context(tqdm(total=n_rec, desc=f"{driver.name} ({params.preset})", mininterval=0.5,
                                        unit=getattr(driver, "record_unit", "record"), disable=not request.progress,
@@ -73,8 +77,10 @@ def run(driver, params, request: RunRequest) -> RunResult:
             if r == 0 and request.compile:  # the first interval traces and compiles (or loads the cache)
                 bar.set_postfix_str("compiling (first interval)")
             state = driver.advance(state, dt_rec_s)
-            if r == 0 and request.compile:
-                bar.set_postfix_str("", refresh=False)
+            if r == 0:
+                tracing.close()
+                if request.compile:
+                    bar.set_postfix_str("", refresh=False)
             for name, v in driver.observe(state, request.record).items():
                 if name not in rec:
                     rec[name] = torch.empty(*v.shape, n_rec, dtype=v.dtype, device=v.device)

@@ -158,6 +158,39 @@ def test_a_failing_compile_runs_eagerly_with_one_warning_and_the_eager_results(t
     assert (ds.status.values == 0).all()
 
 
+def test_the_collector_is_paused_while_a_compiled_run_traces_its_first_interval(tmp_path, monkeypatch):
+    """The garbage collector is off through init and the first interval of a compiled run (dynamo's tracing: ~1 s
+    of full collections per process otherwise) and on again from the second interval; a collector the caller had
+    turned off stays off. The compile fails here (no C++ compiler), so the run is eager and short."""
+    import gc
+
+    monkeypatch.delenv(compile_cache.ENV, raising=False)
+    monkeypatch.setenv("NGVU_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(torch, "compile", _no_compiler)
+    monkeypatch.setattr(compile_cache, "_failed", None)
+    monkeypatch.setattr(syn_mod, "_STEPPERS", {})
+    monkeypatch.setattr(vas_mod, "_COMPILED_RHS", {})
+    seen = []
+    for name in ("init", "advance"):
+        real = getattr(UnitModel, name)
+        monkeypatch.setattr(UnitModel, name, lambda self, *a, _real=real, _name=name: seen.append(
+            (_name, gc.isenabled())) or _real(self, *a))
+    kw = dict(members=1, duration_s=0.15, dt_ms=0.05, record=["radius"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", compile_cache.CompileFallbackWarning)
+        ngvu.simulate("unit", compile=True, **kw)
+        assert seen == [("init", False), ("advance", False), ("advance", True), ("advance", True)] and gc.isenabled()
+        seen.clear()
+        ngvu.simulate("unit", compile=False, **kw)
+        assert all(on for _, on in seen)
+        gc.disable()
+        try:
+            ngvu.simulate("unit", compile=True, **kw)
+            assert not gc.isenabled()
+        finally:
+            gc.enable()
+
+
 def _timing():
     spec = importlib.util.spec_from_file_location("_timing", BENCHMARKS / "_timing.py")
     mod = importlib.util.module_from_spec(spec)
