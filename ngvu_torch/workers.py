@@ -16,6 +16,8 @@ only, and a column's arithmetic does not depend on its batch position or width, 
 one-process run bitwise (same device and dtype, same compile choice, which the caller resolves once for the whole
 run).
 
+Each worker starts with glibc's per-thread cache of freed memory chunks widened (:func:`worker_environment`).
+
 Default (:func:`default_workers`): every core this process may use, at most as many workers as parts
 (:func:`max_parts`), and one process where the run is too short for the start of a worker (importing torch,
 building the state: :data:`WORKER_START_S`) to pay.
@@ -23,6 +25,7 @@ building the state: :data:`WORKER_START_S`) to pay.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
@@ -119,6 +122,32 @@ def _run_part(model: str, params, request) -> RunResult:
     return run(get_model(model), params, request)
 
 
+# glibc's tcache keeps 7 freed chunks of each size per thread by default; a compiled step allocates and frees ~80
+# buffers of a few sizes every iteration, so most of them took malloc's slow path (perf: _int_malloc, _int_free and
+# malloc_consolidate above the step's own kernel). With 1000 per size the compiled synapse stepped 16 % (paper) and
+# 22 % (seed) faster, with the same bits (docs/unit.md). Read by the dynamic loader at a process start, so it can
+# only be given to processes this one starts; elsewhere than glibc it is ignored.
+MALLOC_TUNABLES = {"glibc.malloc.tcache_count": "1000"}
+
+
+@contextlib.contextmanager
+def worker_environment():
+    """``GLIBC_TUNABLES`` with :data:`MALLOC_TUNABLES` while worker processes are started (they take the environment
+    of that moment), the user's own tunables kept and a tunable the user set left at the user's value; restored
+    on exit."""
+    old = os.environ.get("GLIBC_TUNABLES")
+    own = [t for t in (old or "").split(":") if t]
+    named = {t.split("=", 1)[0] for t in own}
+    os.environ["GLIBC_TUNABLES"] = ":".join(own + [f"{k}={v}" for k, v in MALLOC_TUNABLES.items() if k not in named])
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("GLIBC_TUNABLES", None)
+        else:
+            os.environ["GLIBC_TUNABLES"] = old
+
+
 def run_split(driver, params, request, workers: int) -> RunResult:
     """:func:`ngvu_torch.simulation.run` of ``request`` split over ``workers`` spawned processes
     (the progress bar is the first part's), split by member or by unit (module docstring); the parts' records
@@ -134,7 +163,7 @@ def run_split(driver, params, request, workers: int) -> RunResult:
     cut = unit_part_request if by_unit else part_request
     requests = [replace(cut(request, sl, request.progress and i == 0), options=part_options(request.options, i == 0))
                 for i, sl in enumerate(parts)]
-    with ProcessPoolExecutor(len(parts), mp_context=multiprocessing.get_context("spawn")) as pool:
+    with worker_environment(), ProcessPoolExecutor(len(parts), mp_context=multiprocessing.get_context("spawn")) as pool:
         results = list(pool.map(_run_part, [driver.name] * len(parts), [params] * len(parts), requests))
     join_attrs = getattr(driver, "join_run_attrs", lambda attrs: attrs[0])
     if by_unit:

@@ -1,6 +1,9 @@
 """Issue 15, every core: a run split across worker processes (by member or by unit) gives the one-process result
 bitwise."""
 
+import os
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -35,6 +38,23 @@ def test_split_and_part_requests_keep_each_members_rows():
     assert a.member_ids.tolist() == [7, 3] and b.member_ids.tolist() == [9]
     assert b.per_member["astrocyte.v_beta"].tolist() == [0.3] and b.per_unit["astrocyte.v_delta"].tolist() == [[4, 5]]
     assert a.progress and not b.progress and tuple(b.inputs["radius_um"].shape) == (1, 2)
+
+
+def test_workers_start_with_the_wider_malloc_cache_and_the_users_tunables_kept(monkeypatch):
+    """Spawned workers see ``GLIBC_TUNABLES`` with the tcache count (a spawned process prints it), a user's other
+    tunables are kept, a user's own tcache count wins, and this process's environment is restored."""
+    probe = [sys.executable, "-c", "import os; print(os.environ['GLIBC_TUNABLES'])"]
+    monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
+    with workers.worker_environment():
+        assert subprocess.run(probe, capture_output=True, text=True, check=True).stdout.strip() == \
+            "glibc.malloc.tcache_count=1000"
+    assert "GLIBC_TUNABLES" not in os.environ
+    for user, seen in (("glibc.malloc.mxfast=0", "glibc.malloc.mxfast=0:glibc.malloc.tcache_count=1000"),
+                       ("glibc.malloc.tcache_count=50", "glibc.malloc.tcache_count=50")):
+        monkeypatch.setenv("GLIBC_TUNABLES", user)
+        with workers.worker_environment():
+            assert subprocess.run(probe, capture_output=True, text=True, check=True).stdout.strip() == seen
+        assert os.environ["GLIBC_TUNABLES"] == user
 
 
 def test_default_workers_use_every_core_only_where_it_pays(monkeypatch):

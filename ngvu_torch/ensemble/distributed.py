@@ -34,8 +34,12 @@ def dask_client(workers: int | None = None, scheduler: str | None = None):
         return
     if workers < 1:
         raise ConfigError(f"--workers {workers!r} must be >= 1")
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+    from ..workers import worker_environment
+
+    with worker_environment():  # the worker processes start here, with it
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
+    with cluster, Client(cluster) as client:
         yield client
 
 
