@@ -9,7 +9,7 @@ stores of 1 and N workers are compared bitwise. Targets of issue 15: paper <= 30
 ``--baseline DIR`` times an earlier source tree (e.g. ``git worktree add /tmp/base <rev>``) in the same run, each
 of its rows right before the same row of this one, with the largest relative radius difference of the two stores.
 This CPU's speed drifts by up to 2x within an hour, so every row also carries ``probe_s``, the seconds of a fixed
-pure-Python loop measured just before it (0.8 s on this 2-core CPU at its fastest).
+pure-Python loop measured just before it (0.28-1.6 s seen on this 2-core CPU).
 
     python benchmarks/unit_workers.py [--presets paper seed] [--duration 60] [--workers 1 2]
         [--network PATH] [--baseline DIR] [--repeat N] [--out benchmarks/results/unit_workers.json]
@@ -95,8 +95,8 @@ def main():
                     speed = probe()
                     wall = ngvu_cell(args.network, preset, args.duration, w, out, source=src)
                     ref.setdefault(name, out)
-                    rows.append({"preset": preset, "workers": w, "code": name, "round": rnd, "wall_s": wall, "units": 50,
-                                 "unit_s_per_wall_s": 50 * args.duration / wall, "target_s": TARGET_S[preset],
+                    rows.append({"preset": preset, "workers": w, "code": name, "round": rnd, "wall_s": wall,
+                                 "units": 50, "unit_s_per_wall_s": 50 * args.duration / wall, "target_s": TARGET_S[preset],
                                  "bitwise_vs_first": same_bits(ref[name], out), "probe_s": speed,
                                  "radius_vs_baseline": (radius_apart(out, tmp / f"{preset}_{w}_baseline_{rnd}.zarr")
                                                         if args.baseline and name == "this" else None)})

@@ -64,8 +64,8 @@ def test_auto_rule_of_the_paced_step(duration_s, members, compiles):
     req = _request(members, duration_s, options={})  # paper's default: paced
     eager, compiled, compile_s = m.run_costs(ps, req)
     assert m.auto_compile(ps, req) is compiles
-    if (duration_s, members) == (1.0, 1):  # measured: 27-28 s eager for the synapse (stop 25), 0.1 s vascular
-        assert 20 < eager < 45 and compile_s > 150  # (4.4 s before spine Ca was exact over each substep)
+    if (duration_s, members) == (1.0, 1):  # cost model: 24.3 s eager for the synapse (27-28 s measured at stop
+        assert 20 < eager < 45 and compile_s > 150  # 25), 0.1 s vascular (4.4 s before spine Ca was exact)
     fixed_eager, fixed_compiled, _ = m.run_costs(ps, _request(members, duration_s))
     assert compiled < fixed_compiled / (3 if members <= 64 else 1)  # measured: x4.9 at 50 units
     if members == 1:

@@ -237,7 +237,8 @@ def test_synapse_look_ahead_is_window_by_window_bitwise(monkeypatch):
     """The unit steps its synapse up to LOOKAHEAD_WINDOWS windows ahead of the vascular block (each column on into
     its next window without waiting for the others): every variable, the release events summed over a record
     interval of two windows and the status equal those of window-by-window stepping bitwise, with the columns of a
-    frozen member (saturated SERCA: out of range in its first window) among them, and the look-ahead never runs past the run."""
+    frozen member (saturated SERCA: out of range in its first window) among them, and the look-ahead never runs past
+    the run."""
     import ngvu_torch.cell.unit as unit_mod
     from ngvu_torch import simulate
 

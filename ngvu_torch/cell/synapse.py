@@ -405,8 +405,8 @@ class Synapse:
                 y_out[self.idx["glu_cleft"]])
 
     def paced_step(self, y, p, t, k, keys, t_end, code, lo, hi, pace: Pace):
-        """One event-paced step of every column to at most its ``t_end`` (ms, ``[batch]``): ``t`` (ms, float64) and ``k``
-        (int64) are per column ``[batch]``; the step ``dt`` of each column is :meth:`Pace.dt` of its state.
+        """One event-paced step of every column to at most its ``t_end`` (ms, ``[batch]``): ``t`` (ms, float64) and
+        ``k`` (int64) are per column ``[batch]``; the step ``dt`` of each column is :meth:`Pace.dt` of its state.
 
         The continuous states take the exponential step of :meth:`step` at that ``dt``; the discrete parts
         keep their laws at any ``dt``. Each Ca sensor draws the path of its next :data:`SENSOR_JUMPS`
@@ -731,7 +731,7 @@ class SynapseModel(DriverBase):
         of each window's end (:class:`~ngvu_torch.integrate.splitting.Windows`; :meth:`at_window` makes it a state).
         A column's path is the one of ``n`` calls of :meth:`advance`, bitwise; paced, the batch takes fewer steps
         (each column goes on into its next window without waiting for the others)."""
-        steps_in(window_s, state.stepper.dt)
+        steps_in(window_s, state.stepper.dt)  # a whole number of steps, or a ConfigError
         s = state
         s.y, s.code, s.clock, ahead = s.stepper.windows(s.y, s.code, s.clock, n, window_s * 1e3, s.p, s.keys, s.lo,
                                                         s.hi)

@@ -79,8 +79,8 @@ def ros2_adaptive(f, y: torch.Tensor, h: float, error_ratio, min_fraction: float
     clipped to [min_fraction h, h]; None: ``h``): a caller that steps window after window passes the previous
     window's ``first``, since each window of the unit starts the same kind of transient (docs/unit.md: 13 % fewer
     substeps than a first trial of the whole window, rejected down to it). ``exact(y0, y1, err, h, cols)`` (None:
-    none) returns ``(y1, err)`` (the substep's own tensors, which it may update in place) with the rows that have a closed-form solution over a substep of length ``h``
-    (``[columns]``) set to it and their error estimate to 0, before the error test: ROS2 keeps order 2 for the
+    none) returns ``(y1, err)`` (the substep's own tensors, which it may update in place) with the rows that have a
+    closed-form solution over a substep of length ``h`` (``[columns]``) set to it and their error estimate to 0, before the error test: ROS2 keeps order 2 for the
     other rows, and such a row's own transient no longer sets the substeps (the vascular block's neuronal Ca,
     :func:`~ngvu_torch.cell.nitric_oxide.ca_n_exact`).
 
